@@ -1,0 +1,60 @@
+"""The root ``peecctl`` command: registers one sub-app per noun and the verbs."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import click
+import typer
+from typer.core import TyperGroup
+
+from peecctl import __version__
+from peecctl.commands import config_cmd, simulate
+from peecctl.commands._common import AppState
+from peecctl.core.errors import PeecError
+
+
+class PeecGroup(TyperGroup):
+    """Turns every PeecError raised below into ``Error: ...`` on stderr and its exit code."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except PeecError as exc:
+            typer.echo(f"Error: {exc}", err=True)
+            raise typer.Exit(exc.exit_code) from None
+
+
+app = typer.Typer(
+    cls=PeecGroup,
+    name="peecctl",
+    help="Pursuit-evasion games with communication under threat: simulate, train, evaluate, report.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"peecctl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    ctx: typer.Context,
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
+    """peecctl: the SHADOW paper's PEEC game and experiments, one command each."""
+    ctx.obj = AppState()
+
+
+app.add_typer(config_cmd.app, name="config")
+app.command("simulate")(simulate.simulate)
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,36 @@
+"""``peecctl simulate``: scripted pursuer against scripted evader, one batch, an outcome table."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from peecctl.commands._common import ConfigFile, JsonFlag, SetOverrides, render, resolve_config
+from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
+from peecctl.core.errors import UsageError
+from peecctl.core.simulation import episode_seeds, outcome_summary, play_episodes
+
+
+def simulate(
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes, all played in one batch.")] = 200,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the episode seeds.")] = 0,
+    query_every: Annotated[
+        int, typer.Option("--query-every", help="The scripted pursuer queries every K steps (0: never).")
+    ] = 30,
+    config: ConfigFile = None,
+    set_: SetOverrides = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Play scripted pursuer against scripted evader and print P_win, P_shot, P_timeout."""
+    if episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    if seed < 0:
+        raise UsageError("--seed must be >= 0")
+    if query_every < 0:
+        raise UsageError("--query-every must be >= 0 (0 means never)")
+    cfg = resolve_config(config, set_)
+    seeds = episode_seeds(seed, episodes, "simulate")
+    records = play_episodes(cfg, seeds, ScriptedPursuer(query_every, cfg.game), ScriptedEvader())
+    summary = {"seed": seed, "query_every": query_every, **outcome_summary(records)}
+    render([summary], as_json=as_json, title="scripted pursuer vs scripted evader")

@@ -1,0 +1,1 @@
+"""The science of peecctl: game, observations, learners, training, evaluation, statistics, store."""

@@ -1,0 +1,1 @@
+"""Policies and learners: scripted players here; the learners (SHADOW, baselines) beside them."""

@@ -1,0 +1,76 @@
+"""Scripted players, for simulation, tests and the default opponents of the Gymnasium views.
+
+Both work on batches of internal states (B, OBSERVATION_DIM) from the Mediator and accept a
+single observation (OBSERVATION_DIM,) too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from peecctl.core.config import GameConfig
+from peecctl.core.game import wrap_angle
+from peecctl.core.mediator import FIELD
+
+#: Proportional steering gain: a = clip(gain * heading error in rad, -1, 1).
+STEERING_GAIN = 2.0
+#: The evader starts pushing away from a wall this close (as a fraction of the map width).
+WALL_MARGIN = 0.12
+
+
+def _heading(obs: np.ndarray) -> np.ndarray:
+    return np.arctan2(obs[:, FIELD["own_sin_psi"]], obs[:, FIELD["own_cos_psi"]])
+
+
+def steer_towards(obs: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Steering in [-1, 1] that turns the player's heading towards ``direction`` (B, 2)."""
+    error = wrap_angle(np.arctan2(direction[:, 1], direction[:, 0]) - _heading(obs))
+    return np.clip(STEERING_GAIN * error, -1.0, 1.0)
+
+
+class ScriptedPursuer:
+    """Steers to the evader's estimated (else last known) position; queries every ``query_every`` steps.
+
+    Queries happen at steps t = k, 2k, 3k, ... (t counted from 0); ``query_every = 0`` never queries.
+    Returns ``(steering (B,), query (B,) int)`` for a batch, ``(steering (1,), query int)`` for one
+    observation.
+    """
+
+    def __init__(self, query_every: int = 30, game: GameConfig | None = None):
+        if query_every < 0:
+            raise ValueError("query_every must be >= 0")
+        self.query_every = query_every
+        self.max_steps = (game or GameConfig()).max_steps
+
+    def __call__(self, obs: np.ndarray):
+        single = obs.ndim == 1
+        obs = np.atleast_2d(obs)
+        own = obs[:, [FIELD["own_x"], FIELD["own_y"]]]
+        target = obs[:, [FIELD["estimate_x"], FIELD["estimate_y"]]]
+        steer = steer_towards(obs, target - own)
+        t = np.rint(obs[:, FIELD["time"]] * self.max_steps).astype(np.int64)
+        if self.query_every:
+            query = ((t > 0) & (t % self.query_every == 0)).astype(np.int64)
+        else:
+            query = np.zeros(len(obs), dtype=np.int64)
+        if single:
+            return steer.astype(np.float32), int(query[0])
+        return steer, query
+
+
+class ScriptedEvader:
+    """Turns away from the pursuer's last known position, and away from walls it comes close to."""
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        single = obs.ndim == 1
+        obs = np.atleast_2d(obs)
+        own = obs[:, [FIELD["own_x"], FIELD["own_y"]]]
+        threat = obs[:, [FIELD["estimate_x"], FIELD["estimate_y"]]]
+        away = own - threat
+        away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-6)
+        # Each wall closer than WALL_MARGIN pushes inwards, harder the closer it is.
+        push_low = np.clip(1.0 - own / WALL_MARGIN, 0.0, None)
+        push_high = np.clip(1.0 - (1.0 - own) / WALL_MARGIN, 0.0, None)
+        direction = away + 3.0 * (push_low - push_high)
+        steer = steer_towards(obs, direction)
+        return steer.astype(np.float32)[:1] if single else steer

@@ -1,0 +1,358 @@
+"""Typed configuration: one tree of dataclasses whose defaults are SPEC's values, and nowhere else.
+
+A config is built from the defaults, then a TOML file (``--config FILE``), then ``--set
+section.key=value`` overrides, in that order. Every field carries its allowed range, so a
+bad value is refused with the key and the range named, and an unknown key with the valid
+keys of its section.
+
+Ranges of per-episode parameters (``game.speed_ratio``, ``game.shooting_radius``) are pairs
+``[low, high]`` drawn uniformly per episode; a single number pins the parameter (low = high).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from peecctl.core.errors import ConfigError
+
+Range = tuple[float, float]
+
+KNOT = 1852.0 / 3600.0  # m/s
+
+
+def _field(default: Any, doc: str, *, gt=None, ge=None, le=None, lt=None, choices=None):
+    """A config field with its documentation and allowed range."""
+    meta = {"doc": doc, "gt": gt, "ge": ge, "le": le, "lt": lt, "choices": choices}
+    if isinstance(default, (list, dict)) or dataclasses.is_dataclass(default):
+        return field(default_factory=lambda: default, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _section(cls, doc: str):
+    return field(default_factory=cls, metadata={"doc": doc})
+
+
+@dataclass
+class GameConfig:
+    """The PEEC game (SPEC section 1)."""
+
+    width: float = _field(1000.0, "map width W (m)", gt=0)
+    height: float = _field(1000.0, "map height H (m)", gt=0)
+    dt: float = _field(1.0, "time step (s)", gt=0)
+    horizon: float = _field(1000.0, "maximum mission time T (s); T/dt steps at most", gt=0)
+    reference_speed: float = _field(15 * KNOT, "v_ref = pursuer speed v_p (m/s), 15 kn", gt=0)
+    speed_ratio: Range = _field((0.1, 4.0), "rho = v_e/v_p, drawn U(low, high) per episode", gt=0)
+    lateral_acceleration: float = _field(0.9 * math.pi, "bound U on |u| (m/s^2), both players", gt=0)
+    capture_radius: float = _field(25.0, "r_c (m)", gt=0)
+    shooting_radius: Range = _field((25.0, 100.0), "r_sh (m), drawn U(low, high) per episode", gt=0)
+    min_initial_distance: float = _field(100.0, "initial positions resampled until this far apart (m)", ge=0)
+
+    @property
+    def max_steps(self) -> int:
+        """T/dt, the number of steps after which an episode times out."""
+        return max(1, int(round(self.horizon / self.dt)))
+
+
+@dataclass
+class RewardConfig:
+    """Per-step reward coefficients and terminal rewards (SPEC section 2)."""
+
+    time: float = _field(0.5, "alpha_T: time penalty per second (pursuer -, evader +)", ge=0)
+    query: float = _field(0.0, "alpha_Q: pursuer's penalty per query")
+    boundary: float = _field(10.0, "alpha_B: penalty per step on which a player is clipped at the map edge", ge=0)
+    acceleration: float = _field(0.5, "alpha_A: penalty per unit steering cost |u|/U", ge=0)
+    capture: float = _field(1000.0, "terminal reward of the pursuer on capture (the evader gets minus this)", ge=0)
+    shot: float = _field(100.0, "terminal penalty of the pursuer when shot", ge=0)
+
+
+@dataclass
+class TD3Config:
+    """TD3 navigation learner (paper Table, SPEC section 4)."""
+
+    tau: float = _field(0.005, "soft target update rate", gt=0, le=1)
+    policy_noise: float = _field(0.2, "target policy smoothing noise std", ge=0)
+    noise_clip: float = _field(0.5, "target policy smoothing noise clip", ge=0)
+    policy_delay: int = _field(5, "critic updates per actor and target update", ge=1)
+    exploration_noise: float = _field(0.1, "Gaussian action noise std while acting", ge=0)
+
+
+@dataclass
+class PPOConfig:
+    """PPO query-decision learner (pursuer only)."""
+
+    clip: float = _field(0.2, "policy ratio clip epsilon", gt=0, lt=1)
+    gae_lambda: float = _field(0.95, "lambda of generalised advantage estimation", ge=0, le=1)
+
+
+@dataclass
+class OpponentModelConfig:
+    """The opponent model: estimate of the opponent's current position and sigma."""
+
+    enabled: bool = _field(True, "use the opponent model's estimate (off: last observed position, sigma 0)")
+    supervision: str = _field(
+        "observed",
+        "train on the true position only when observed (the paper) or on every step (privileged)",
+        choices=("observed", "privileged"),
+    )
+
+
+@dataclass
+class AgentConfig:
+    """One player's learners. The evader has no query module, so it ignores ``ppo``."""
+
+    memory: str = _field("lstm", "recurrent memory: lstm, or none (a feed-forward layer of equal width)", choices=("lstm", "none"))
+    hidden_dim: int = _field(256, "hidden width of every network", ge=1)
+    lr: float = _field(3e-4, "learning rate of every optimiser", gt=0)
+    gamma: float = _field(0.99, "discount factor", gt=0, le=1)
+    batch_size: int = _field(32, "minibatch size (sequences)", ge=1)
+    replay_size: int = _field(1_000_000, "replay buffer capacity (transitions)", ge=1)
+    td3: TD3Config = _section(TD3Config, "TD3 navigation")
+    ppo: PPOConfig = _section(PPOConfig, "PPO query decision (pursuer only)")
+    opponent_model: OpponentModelConfig = _section(OpponentModelConfig, "opponent model")
+
+
+@dataclass
+class AgentsConfig:
+    """Both players' learners."""
+
+    pursuer: AgentConfig = _section(AgentConfig, "the pursuer")
+    evader: AgentConfig = _section(AgentConfig, "the evader")
+
+
+@dataclass
+class TrainingConfig:
+    """The co-training protocol (SPEC section 4)."""
+
+    episodes: int = _field(20_000, "training episodes", ge=1)
+    seed: int = _field(0, "seed of the training episodes and of every learner", ge=0)
+    validate_every: int = _field(250, "validation every this many training episodes", ge=1)
+    validation_episodes: int = _field(50, "episodes of one validation (fixed seeds, deterministic policies)", ge=1)
+
+
+@dataclass
+class EvaluationConfig:
+    """The held-out evaluation (SPEC section 6)."""
+
+    episodes: int = _field(500, "held-out evaluation episodes", ge=1)
+    seed: int = _field(
+        20_240_601,
+        "the one fixed evaluation seed; its episode seeds come from a stream training never draws from",
+        ge=0,
+    )
+
+
+@dataclass
+class PEECConfig:
+    """The whole configuration tree."""
+
+    game: GameConfig = _section(GameConfig, "the game")
+    rewards: RewardConfig = _section(RewardConfig, "rewards")
+    agents: AgentsConfig = _section(AgentsConfig, "learners")
+    training: TrainingConfig = _section(TrainingConfig, "training")
+    evaluation: EvaluationConfig = _section(EvaluationConfig, "evaluation")
+
+
+# ---------------------------------------------------------------------------------------------
+# Building, validating and printing configs
+
+
+def _hints(cls) -> dict[str, Any]:
+    return get_type_hints(cls)
+
+
+def _describe_range(meta: dict) -> str:
+    if meta.get("choices"):
+        return "one of " + ", ".join(meta["choices"])
+    parts = []
+    for key, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+        if meta.get(key) is not None:
+            parts.append(f"{sym} {meta[key]:g}")
+    return " and ".join(parts) if parts else "any value"
+
+
+def _check_bounds(key: str, value: float, meta: dict) -> None:
+    bad = (
+        (meta.get("gt") is not None and not value > meta["gt"])
+        or (meta.get("ge") is not None and not value >= meta["ge"])
+        or (meta.get("lt") is not None and not value < meta["lt"])
+        or (meta.get("le") is not None and not value <= meta["le"])
+        or (isinstance(value, float) and not math.isfinite(value))
+    )
+    if bad:
+        raise ConfigError(f"{key} = {value!r} is out of range: allowed {_describe_range(meta)}")
+
+
+def _coerce(key: str, value: Any, tp: Any, meta: dict) -> Any:
+    """Turn a TOML/CLI value into the field's type, or raise a ConfigError naming the key."""
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} = {value!r} must be true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            else:
+                raise ConfigError(f"{key} = {value!r} must be an integer ({_describe_range(meta)})")
+        _check_bounds(key, value, meta)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key} = {value!r} must be a number ({_describe_range(meta)})")
+        value = float(value)
+        _check_bounds(key, value, meta)
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} = {value!r} must be a string ({_describe_range(meta)})")
+        if meta.get("choices") and value not in meta["choices"]:
+            raise ConfigError(f"{key} = {value!r} is not allowed: {_describe_range(meta)}")
+        return value
+    if tp == Range:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            low = high = value
+        elif isinstance(value, (list, tuple)) and len(value) == 2:
+            low, high = value
+        else:
+            raise ConfigError(f"{key} = {value!r} must be a number (pinned) or a pair [low, high]")
+        low = _coerce(f"{key}[0]", low, float, meta)
+        high = _coerce(f"{key}[1]", high, float, meta)
+        if low > high:
+            raise ConfigError(f"{key} = [{low:g}, {high:g}] is upside down: low must be <= high")
+        return (low, high)
+    raise TypeError(f"unsupported config type {tp!r} for {key}")  # a programming error
+
+
+def _build(cls, data: dict, prefix: str, base=None):
+    """A ``cls`` from ``base`` (or the defaults) with the values of ``data`` applied."""
+    obj = base if base is not None else cls()
+    hints = _hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    changes = {}
+    for key, value in data.items():
+        full = f"{prefix}{key}"
+        if key not in fields:
+            section = prefix.rstrip(".") or "the top level"
+            raise ConfigError(
+                f"unknown key '{full}'; valid keys of {section}: {', '.join(fields)}"
+            )
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise ConfigError(
+                    f"'{full}' is a section; set one of its keys: "
+                    + ", ".join(f"{full}.{f.name}" for f in dataclasses.fields(tp))
+                )
+            changes[key] = _build(tp, value, f"{full}.", getattr(obj, key))
+        else:
+            changes[key] = _coerce(full, value, tp, fields[key].metadata)
+    return dataclasses.replace(obj, **changes)
+
+
+def parse_override(text: str) -> dict:
+    """``"game.dt=0.5"`` -> ``{"game": {"dt": 0.5}}``; the value is read as TOML, else as a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r} must look like section.key=value")
+    dotted, raw = text.split("=", 1)
+    dotted, raw = dotted.strip(), raw.strip()
+    if not dotted or any(not part for part in dotted.split(".")):
+        raise ConfigError(f"--set {text!r} must look like section.key=value")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    tree: dict = {}
+    node = tree
+    parts = dotted.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
+    return tree
+
+
+def from_dict(data: dict, base: PEECConfig | None = None) -> PEECConfig:
+    """Apply a nested dict of values to ``base`` (default: SPEC's defaults)."""
+    return _build(PEECConfig, data, "", base)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> PEECConfig:
+    """The defaults, then the TOML file at ``path``, then each ``section.key=value`` override."""
+    config = PEECConfig()
+    if path is not None:
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+        config = from_dict(data, config)
+    for text in overrides:
+        config = from_dict(parse_override(text), config)
+    return config
+
+
+def to_dict(config) -> dict:
+    """The config as plain nested dicts (ranges as lists), ready for JSON or TOML."""
+    out = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = to_dict(value)
+        elif isinstance(value, tuple):
+            out[f.name] = list(value)
+        else:
+            out[f.name] = value
+    return out
+
+
+def flatten(config) -> dict[str, Any]:
+    """``{"game.dt": 1.0, "agents.pursuer.td3.tau": 0.005, ...}``."""
+    flat: dict[str, Any] = {}
+
+    def walk(node: dict, prefix: str) -> None:
+        for key, value in node.items():
+            if isinstance(value, dict):
+                walk(value, f"{prefix}{key}.")
+            else:
+                flat[f"{prefix}{key}"] = value
+
+    walk(to_dict(config), "")
+    return flat
+
+
+def describe(config) -> list[tuple[str, Any, str]]:
+    """``(dotted key, value, documentation)`` for every field, in tree order."""
+    rows = []
+
+    def walk(obj, prefix: str) -> None:
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                walk(value, f"{prefix}{f.name}.")
+            else:
+                doc = f.metadata.get("doc", "")
+                allowed = _describe_range(f.metadata)
+                rows.append((f"{prefix}{f.name}", list(value) if isinstance(value, tuple) else value,
+                             doc if allowed == "any value" else f"{doc} [{allowed}]"))
+
+    walk(config, "")
+    return rows
+
+
+def config_hash(config) -> str:
+    """A stable sha256 of the resolved config, for grouping identical runs."""
+    text = json.dumps(to_dict(config), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()

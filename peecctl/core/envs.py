@@ -1,0 +1,1 @@
+"""Gymnasium views of the game (placeholder until written below)."""

@@ -1,0 +1,161 @@
+"""The Mediator: what each player may know, turned into its internal state (SPEC section 3).
+
+Both players' observations are built for the whole batch at once. The opponent model plugs
+in through :class:`OpponentEstimate`: a learner reads :meth:`Mediator.opponent_model_inputs`
+(last observed opponent state, t - t0, own state), predicts the opponent's current position
+and sigma, and hands them to :meth:`Mediator.observations`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from peecctl.core.config import GameConfig
+from peecctl.core.game import PEECGame, StepInfo
+
+#: The internal state, one float per name, in this order (SPEC section 3).
+OBSERVATION_FIELDS = (
+    "own_x",            # x / W
+    "own_y",            # y / H
+    "own_cos_psi",
+    "own_sin_psi",
+    "opponent_x",       # last observed opponent position (at t0) / W, H
+    "opponent_y",
+    "opponent_cos_psi",
+    "opponent_sin_psi",
+    "elapsed",          # (t - t0) / T
+    "estimate_x",       # estimated current opponent position / W, H
+    "estimate_y",
+    "sigma",            # its uncertainty / W (0 when just observed)
+    "time",             # t / T
+    "observed_now",     # 1 if an observation arrived this step (and at t = 0)
+    "pursuer_speed",    # v_p / v_ref
+    "evader_speed",     # v_e / v_ref
+    "capture_radius",   # r_c / W
+    "shooting_radius",  # r_sh / W
+)
+OBSERVATION_DIM = len(OBSERVATION_FIELDS)
+FIELD = {name: i for i, name in enumerate(OBSERVATION_FIELDS)}
+
+
+def observation_bounds(game: GameConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of every observation field, for a Gymnasium ``Box``."""
+    low = np.zeros(OBSERVATION_DIM, dtype=np.float32)
+    high = np.ones(OBSERVATION_DIM, dtype=np.float32)
+    for name in ("own_cos_psi", "own_sin_psi", "opponent_cos_psi", "opponent_sin_psi"):
+        low[FIELD[name]] = -1.0
+    high[FIELD["sigma"]] = np.inf
+    high[FIELD["pursuer_speed"]] = 1.0
+    high[FIELD["evader_speed"]] = game.speed_ratio[1]
+    high[FIELD["capture_radius"]] = game.capture_radius / game.width
+    high[FIELD["shooting_radius"]] = game.shooting_radius[1] / game.width
+    return low, high
+
+
+@dataclass
+class OpponentEstimate:
+    """An opponent model's output for the batch: position (B, 2) in metres, sigma (B,) in metres."""
+
+    position: np.ndarray
+    sigma: np.ndarray
+
+
+class Mediator:
+    """Keeps, per episode, what each player last observed of the other, and builds observations.
+
+    Observations happen at t = 0 (both know the start state) and after every query that the
+    pursuer survives; then both players see the full state, so t0 is shared.
+    """
+
+    def __init__(self, game: PEECGame):
+        self.game = game
+        n = game.num_episodes
+        self.last_evader_state = np.zeros((n, 3))   # the pursuer's last observation of the evader
+        self.last_pursuer_state = np.zeros((n, 3))  # the evader's last observation of the pursuer
+        self.t0 = np.zeros(n, dtype=np.int64)
+        self.observed_now = np.zeros(n, dtype=bool)
+
+    def reset(self, indices=None) -> None:
+        """Call after ``game.reset(...)`` for the same slots: both players know the start state."""
+        idx = slice(None) if indices is None else np.atleast_1d(indices)
+        self.last_evader_state[idx] = self.game.evader_state[idx]
+        self.last_pursuer_state[idx] = self.game.pursuer_state[idx]
+        self.t0[idx] = self.game.step_count[idx]
+        self.observed_now[idx] = True
+
+    def update(self, info: StepInfo) -> None:
+        """Record what the step revealed: a survived query shows both players the full state."""
+        seen = info.observed
+        self.last_evader_state[seen] = self.game.evader_state[seen]
+        self.last_pursuer_state[seen] = self.game.pursuer_state[seen]
+        self.t0[seen] = self.game.step_count[seen]
+        self.observed_now = np.where(info.active, seen, self.observed_now)
+
+    def elapsed_steps(self) -> np.ndarray:
+        """t - t0 in steps."""
+        return self.game.step_count - self.t0
+
+    def opponent_model_inputs(self, player: str) -> dict[str, np.ndarray]:
+        """What an opponent model of ``player`` ("pursuer" or "evader") may use, in SI units.
+
+        ``last_observed`` (B, 3): the opponent's state at t0; ``elapsed`` (B,): t - t0 in
+        seconds; ``own`` (B, 3): the player's own current state.
+        """
+        g = self.game
+        if player == "pursuer":
+            last, own = self.last_evader_state, g.pursuer_state
+        elif player == "evader":
+            last, own = self.last_pursuer_state, g.evader_state
+        else:
+            raise ValueError(f"player must be 'pursuer' or 'evader', not {player!r}")
+        return {"last_observed": last.copy(), "elapsed": self.elapsed_steps() * g.config.dt, "own": own}
+
+    def observations(
+        self,
+        pursuer_estimate: OpponentEstimate | None = None,
+        evader_estimate: OpponentEstimate | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The internal states (B, OBSERVATION_DIM) of the pursuer and the evader, float32.
+
+        Without an estimate (opponent model off), the estimate is the last observed position
+        with sigma 0. When the opponent was just observed (t = t0), the estimate is the
+        observation itself with sigma 0, whatever a model says.
+        """
+        g = self.game
+        return (
+            self._build(g.pursuer_state, self.last_evader_state, pursuer_estimate),
+            self._build(g.evader_state, self.last_pursuer_state, evader_estimate),
+        )
+
+    def _build(self, own: np.ndarray, last_opponent: np.ndarray, estimate: OpponentEstimate | None) -> np.ndarray:
+        g, cfg = self.game, self.game.config
+        n = g.num_episodes
+        scale = np.array([cfg.width, cfg.height])
+        just_seen = self.elapsed_steps() == 0
+        if estimate is None:
+            est_xy, sigma = last_opponent[:, :2], np.zeros(n)
+        else:
+            est_xy = np.clip(np.asarray(estimate.position, float), 0.0, scale)
+            sigma = np.asarray(estimate.sigma, float)
+            est_xy = np.where(just_seen[:, None], last_opponent[:, :2], est_xy)
+            sigma = np.where(just_seen, 0.0, sigma)
+        horizon_steps = g.max_steps
+        obs = np.empty((n, OBSERVATION_DIM), dtype=np.float32)
+        obs[:, 0:2] = own[:, :2] / scale
+        obs[:, 2] = np.cos(own[:, 2])
+        obs[:, 3] = np.sin(own[:, 2])
+        obs[:, 4:6] = last_opponent[:, :2] / scale
+        obs[:, 6] = np.cos(last_opponent[:, 2])
+        obs[:, 7] = np.sin(last_opponent[:, 2])
+        obs[:, 8] = self.elapsed_steps() / horizon_steps
+        obs[:, 9:11] = est_xy / scale
+        obs[:, 11] = sigma / cfg.width
+        obs[:, 12] = g.step_count / horizon_steps
+        obs[:, 13] = self.observed_now
+        obs[:, 14] = 1.0
+        obs[:, 15] = g.speed_ratio
+        obs[:, 16] = cfg.capture_radius / cfg.width
+        obs[:, 17] = g.shooting_radius / cfg.width
+        return obs
