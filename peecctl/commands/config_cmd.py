@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import typer
 
-from peecctl.commands._common import ConfigFile, JsonFlag, SetOverrides, print_json, render, resolve_config
+from peecctl.commands._common import (
+    ConfigFile,
+    JsonFlag,
+    SetOverrides,
+    print_json,
+    render,
+    resolve_config,
+)
 from peecctl.core.config import describe, to_dict
 
 app = typer.Typer(help="Inspect the configuration.", no_args_is_help=True)

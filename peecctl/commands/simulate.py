@@ -6,7 +6,14 @@ from typing import Annotated
 
 import typer
 
-from peecctl.commands._common import ConfigFile, JsonFlag, SetOverrides, render, resolve_config
+from peecctl.commands._common import (
+    ConfigFile,
+    JsonFlag,
+    SetOverrides,
+    print_json,
+    render,
+    resolve_config,
+)
 from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
 from peecctl.core.errors import UsageError
 from peecctl.core.simulation import episode_seeds, outcome_summary, play_episodes
@@ -33,4 +40,9 @@ def simulate(
     seeds = episode_seeds(seed, episodes, "simulate")
     records = play_episodes(cfg, seeds, ScriptedPursuer(query_every, cfg.game), ScriptedEvader())
     summary = {"seed": seed, "query_every": query_every, **outcome_summary(records)}
-    render([summary], as_json=as_json, title="scripted pursuer vs scripted evader")
+    if as_json:
+        print_json(summary)
+        return
+    columns = ["episodes", "P_win", "P_shot", "P_timeout", "mean_length", "mean_queries"]
+    render([summary], as_json=False, columns=columns,
+           title=f"scripted pursuer (query every {query_every}) vs scripted evader, seed {seed}")

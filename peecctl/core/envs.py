@@ -1,1 +1,276 @@
-"""Gymnasium views of the game (placeholder until written below)."""
+"""Gymnasium views of the PEEC game, registered as ``peecctl/PEEC-Pursuer-v0`` and ``peecctl/PEEC-Evader-v0``.
+
+Each view lets one player act while the other is driven by a policy given at construction.
+All views run on :class:`~peecctl.core.game.PEECGame` (B = 1 for the single-episode envs,
+B = num_envs for the vector envs), so there is one game core and no copied constants.
+
+| id | action | the other player |
+|---|---|---|
+| ``peecctl/PEEC-Pursuer-v0`` | ``Tuple(Box([-1], [1]), Discrete(2))``: steering, query | ``evader_policy(obs) -> (1,)`` |
+| ``peecctl/PEEC-Evader-v0`` | ``Box([-1], [1])``: steering | ``pursuer_policy(obs) -> ((1,), int)`` |
+
+The observation is the acting player's internal state from the Mediator
+(:data:`~peecctl.core.mediator.OBSERVATION_FIELDS`, 18 floats); the other player's policy sees
+its own internal state. Rewards are the acting player's (SPEC section 2). ``terminated`` is a
+capture or a shot, ``truncated`` the time limit T/dt.
+
+``reset(seed=..., options=...)``: without options the start state, rho and r_sh are drawn as
+for training; ``options`` may pin any of ``pursuer`` (x, y, psi), ``evader`` (x, y, psi),
+``speed_ratio``, ``shooting_radius``. Every draw (start, parameters, shots) comes from an
+episode seed taken from the env's ``np_random``, so Gymnasium's determinism checks hold.
+
+The vector forms (``gymnasium.make_vec(id, num_envs=B)``) step B episodes in one game call and
+autoreset in Gymnasium's default ``NEXT_STEP`` mode; there the other player's policy is called
+once per step on the whole batch (B, 18) and returns (B,) steering (and (B,) queries).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
+from peecctl.core.config import PEECConfig
+from peecctl.core.game import OUTCOME_NAMES, PEECGame, StepInfo
+from peecctl.core.mediator import OBSERVATION_DIM, Mediator, observation_bounds
+
+PURSUER_ID = "peecctl/PEEC-Pursuer-v0"
+EVADER_ID = "peecctl/PEEC-Evader-v0"
+
+_PIN_KEYS = {"pursuer": "pursuer_state", "evader": "evader_state",
+             "speed_ratio": "speed_ratio", "shooting_radius": "shooting_radius"}
+
+
+def _pins(options: dict | None) -> dict:
+    """Reset options -> keyword arguments of ``PEECGame.reset``."""
+    options = options or {}
+    unknown = set(options) - set(_PIN_KEYS)
+    if unknown:
+        raise ValueError(f"unknown reset options {sorted(unknown)}; valid: {sorted(_PIN_KEYS)}")
+    return {_PIN_KEYS[k]: v for k, v in options.items()}
+
+
+def _observation_space(config: PEECConfig) -> spaces.Box:
+    low, high = observation_bounds(config.game)
+    return spaces.Box(low, high, shape=(OBSERVATION_DIM,), dtype=np.float32)
+
+
+def _step_info(game: PEECGame, info: StepInfo, i: int) -> dict[str, Any]:
+    return {
+        "state": {"pursuer": tuple(map(float, game.pursuer_state[i])),
+                  "evader": tuple(map(float, game.evader_state[i]))},
+        "outcome": OUTCOME_NAMES[int(info.outcome[i])],
+        "distance": float(info.distance[i]),
+        "query": bool(info.query[i]),
+        "shot": bool(info.shot[i]),
+        "observed": bool(info.observed[i]),
+        "hit_boundary_pursuer": bool(info.hit_boundary_pursuer[i]),
+        "hit_boundary_evader": bool(info.hit_boundary_evader[i]),
+        "steering_cost_pursuer": float(info.steering_cost_pursuer[i]),
+        "steering_cost_evader": float(info.steering_cost_evader[i]),
+        "reward_pursuer": float(info.reward_pursuer[i]),
+        "reward_evader": float(info.reward_evader[i]),
+    }
+
+
+class _PEECEnv(gym.Env):
+    """One episode of the game with one player acting (see the module docstring)."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+    player = "pursuer"
+
+    def __init__(self, config: PEECConfig | None = None):
+        self.config = config or PEECConfig()
+        self.game = PEECGame(1, self.config.game, self.config.rewards)
+        self.mediator = Mediator(self.game)
+        self.observation_space = _observation_space(self.config)
+        self._obs = None  # (pursuer obs, evader obs), each (1, 18)
+
+    def _info(self) -> dict[str, Any]:
+        g = self.game
+        return {"state": {"pursuer": tuple(map(float, g.pursuer_state[0])),
+                          "evader": tuple(map(float, g.evader_state[0]))},
+                "outcome": OUTCOME_NAMES[int(g.outcome[0])],
+                "distance": float(g.distance()[0]),
+                "speed_ratio": float(g.speed_ratio[0]),
+                "shooting_radius": float(g.shooting_radius[0])}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        episode_seed = int(self.np_random.integers(0, 2**62))
+        self.game.reset([episode_seed], **_pins(options))
+        self.mediator.reset()
+        self._obs = self.mediator.observations()
+        return self._own(self._obs)[0].copy(), self._info()
+
+    def _own(self, obs):
+        return obs[0] if self.player == "pursuer" else obs[1]
+
+    def _play(self, steer_p, steer_e, query):
+        if self._obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        info = self.game.step(steer_p, steer_e, query)
+        self.mediator.update(info)
+        self._obs = self.mediator.observations()
+        reward = info.reward_pursuer[0] if self.player == "pursuer" else info.reward_evader[0]
+        out = _step_info(self.game, info, 0)
+        out["speed_ratio"] = float(self.game.speed_ratio[0])
+        out["shooting_radius"] = float(self.game.shooting_radius[0])
+        return (self._own(self._obs)[0].copy(), float(reward), bool(info.terminated[0]),
+                bool(info.truncated[0]), out)
+
+
+class PEECPursuerEnv(_PEECEnv):
+    """The pursuer acts: ``(steering in [-1, 1] shape (1,), query in {0, 1})``."""
+
+    player = "pursuer"
+
+    def __init__(self, evader_policy=None, config: PEECConfig | None = None):
+        super().__init__(config)
+        self.evader_policy = evader_policy or ScriptedEvader()
+        self.action_space = spaces.Tuple((spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32), spaces.Discrete(2)))
+
+    def step(self, action):
+        steer, query = action
+        steer_e = np.asarray(self.evader_policy(self._obs[1][0]), dtype=float).reshape(1)
+        return self._play(np.asarray(steer, float).reshape(1), steer_e, np.asarray([int(query)]))
+
+
+class PEECEvaderEnv(_PEECEnv):
+    """The evader acts: steering in [-1, 1], shape (1,)."""
+
+    player = "evader"
+
+    def __init__(self, pursuer_policy=None, config: PEECConfig | None = None):
+        super().__init__(config)
+        self.pursuer_policy = pursuer_policy or ScriptedPursuer(30, self.config.game)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+
+    def step(self, action):
+        steer_p, query = self.pursuer_policy(self._obs[0][0])
+        return self._play(np.asarray(steer_p, float).reshape(1), np.asarray(action, float).reshape(1),
+                          np.asarray([int(query)]))
+
+
+class _PEECVectorEnv(VectorEnv):
+    """B episodes in one game, one player acting, autoreset in NEXT_STEP mode."""
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    player = "pursuer"
+
+    def __init__(self, num_envs: int = 1, config: PEECConfig | None = None):
+        self.config = config or PEECConfig()
+        self.num_envs = num_envs
+        self.game = PEECGame(num_envs, self.config.game, self.config.rewards)
+        self.mediator = Mediator(self.game)
+        self.single_observation_space = _observation_space(self.config)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self._needs_reset = np.zeros(num_envs, dtype=bool)
+        self._obs = None
+
+    def _own(self, obs):
+        return obs[0] if self.player == "pursuer" else obs[1]
+
+    def _new_seeds(self, count: int) -> np.ndarray:
+        return self.np_random.integers(0, 2**62, size=count, dtype=np.int64)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
+        self.game.reset(self._new_seeds(self.num_envs), **_pins(options))
+        self.mediator.reset()
+        self._needs_reset[:] = False
+        self._obs = self.mediator.observations()
+        return self._own(self._obs).copy(), {}
+
+    def _play(self, steer_p, steer_e, query):
+        if self._obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        restart = np.flatnonzero(self._needs_reset)
+        info = self.game.step(steer_p, steer_e, query)  # episodes that ended last step are frozen
+        self.mediator.update(info)
+        if len(restart):
+            self.game.reset(self._new_seeds(len(restart)), restart)
+            self.mediator.reset(restart)
+        self._needs_reset = info.terminated | info.truncated
+        self._obs = self.mediator.observations()
+        reward = info.reward_pursuer if self.player == "pursuer" else info.reward_evader
+        infos = {
+            "outcome": info.outcome.copy(),
+            "distance": info.distance,
+            "query": info.query,
+            "shot": info.shot,
+            "observed": info.observed,
+            "hit_boundary_pursuer": info.hit_boundary_pursuer,
+            "hit_boundary_evader": info.hit_boundary_evader,
+        }
+        return (self._own(self._obs).copy(), reward.astype(np.float64),
+                info.terminated.copy(), info.truncated.copy(), infos)
+
+
+class PEECPursuerVectorEnv(_PEECVectorEnv):
+    """Vector form of ``peecctl/PEEC-Pursuer-v0``: actions ``(steering (B, 1), query (B,))``."""
+
+    player = "pursuer"
+    single_action_space = spaces.Tuple((spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32), spaces.Discrete(2)))
+
+    def __init__(self, num_envs: int = 1, evader_policy=None, config: PEECConfig | None = None):
+        super().__init__(num_envs, config)
+        self.evader_policy = evader_policy or ScriptedEvader()
+
+    def step(self, actions):
+        steer, query = actions
+        steer_e = np.asarray(self.evader_policy(self._obs[1]), dtype=float).reshape(self.num_envs)
+        return self._play(np.asarray(steer, float).reshape(self.num_envs), steer_e,
+                          np.asarray(query).reshape(self.num_envs))
+
+
+class PEECEvaderVectorEnv(_PEECVectorEnv):
+    """Vector form of ``peecctl/PEEC-Evader-v0``: actions steering (B, 1)."""
+
+    player = "evader"
+    single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+
+    def __init__(self, num_envs: int = 1, pursuer_policy=None, config: PEECConfig | None = None):
+        super().__init__(num_envs, config)
+        self.pursuer_policy = pursuer_policy or ScriptedPursuer(30, self.config.game)
+
+    def step(self, actions):
+        steer_p, query = self.pursuer_policy(self._obs[0])
+        return self._play(np.asarray(steer_p, float).reshape(self.num_envs),
+                          np.asarray(actions, float).reshape(self.num_envs),
+                          np.asarray(query).reshape(self.num_envs))
+
+
+class HybridActionToBox(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
+    """The pursuer's hybrid action as one ``Box([-1, -1], [1, 1])``: steering, then query if > 0.
+
+    For libraries that only handle Box actions (Stable-Baselines3, CleanRL).
+    """
+
+    def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ActionWrapper.__init__(self, env)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    def action(self, action):
+        action = np.asarray(action, dtype=np.float32)
+        return np.clip(action[:1], -1.0, 1.0), int(action[1] > 0)
+
+
+def _register() -> None:
+    for env_id, single, vector in (
+        (PURSUER_ID, "PEECPursuerEnv", "PEECPursuerVectorEnv"),
+        (EVADER_ID, "PEECEvaderEnv", "PEECEvaderVectorEnv"),
+    ):
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=f"{__name__}:{single}", vector_entry_point=f"{__name__}:{vector}")
+
+
+_register()

@@ -14,64 +14,85 @@ from peecctl.core.config import GameConfig, RewardConfig
 
 # Outcome codes, per episode.
 RUNNING, CAPTURE, SHOT, TIMEOUT = 0, 1, 2, 3
+# Rows of the player axis of the game's state arrays.
+PURSUER, EVADER = 0, 1
 OUTCOME_NAMES = {RUNNING: None, CAPTURE: "capture", SHOT: "shot", TIMEOUT: "timeout"}
 
 _TWO_PI = 2.0 * np.pi
 _U64 = np.uint64
 
 
-def wrap_angle(psi: np.ndarray) -> np.ndarray:
-    """Heading wrapped into [-pi, pi)."""
-    return (psi + np.pi) % _TWO_PI - np.pi
+def wrap_angle(psi):
+    """Heading wrapped into [-pi, pi) (floor instead of %: several times faster in NumPy)."""
+    return psi - _TWO_PI * np.floor((psi + np.pi) * (1.0 / _TWO_PI))
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
     """The splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
-    x = x + _U64(0x9E3779B97F4A7C15)
-    x = (x ^ (x >> _U64(30))) * _U64(0xBF58476D1CE4E5B9)
-    x = (x ^ (x >> _U64(27))) * _U64(0x94D049BB133111EB)
+    with np.errstate(over="ignore"):
+        x = x + _U64(0x9E3779B97F4A7C15)
+        x = (x ^ (x >> _U64(30))) * _U64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> _U64(27))) * _U64(0x94D049BB133111EB)
     return x ^ (x >> _U64(31))
 
 
-def shot_uniforms(shot_keys: np.ndarray, steps: np.ndarray) -> np.ndarray:
-    """The uniform in [0, 1) that decides a shot in step ``steps`` of the episodes with ``shot_keys``.
+# Counters of an episode's random stream: which draw is which.
+_DRAW_SPEED_RATIO = 0
+_DRAW_SHOOTING_RADIUS = 1
+_DRAW_START = 8             # start attempt k uses counters 8 + 6k ... 13 + 6k
+_DRAW_SHOT = 1 << 40        # the shot draw of step t uses counter 2^40 + t
+_MAX_START_ATTEMPTS = 1000
 
-    A counter-based stream: the draw of step t depends only on the episode's key (drawn from
-    its seeded generator at reset) and t, never on how many draws came before, so it is the
-    same whatever the policies do and costs one vectorised hash per step for the whole batch.
+
+def _scale(u, low, high):
+    return low + (high - low) * u
+
+
+def episode_keys(seeds: np.ndarray) -> np.ndarray:
+    """The key of each episode's random stream, from its episode seed."""
+    return _splitmix64(np.asarray(seeds).astype(_U64) ^ _U64(0x5EED5EED5EED5EED))
+
+
+def episode_uniforms(keys: np.ndarray, counters) -> np.ndarray:
+    """Draw number ``counters`` of the random streams with ``keys``: uniforms in [0, 1).
+
+    A counter-based generator (like Philox in JAX or NumPy): draw i of an episode depends only
+    on its seed and i, never on how many draws came before or on other episodes, so a whole
+    batch draws in one vectorised hash and one episode seed replays one episode exactly,
+    whatever the policies do with their own randomness.
     """
-    with np.errstate(over="ignore"):
-        bits = _splitmix64(shot_keys ^ _splitmix64(steps.astype(_U64)))
+    bits = _splitmix64(keys ^ _splitmix64(np.asarray(counters).astype(_U64)))
     return (bits >> _U64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
-def integrate_arc(xy: np.ndarray, psi: np.ndarray, speed: np.ndarray, u: np.ndarray, dt: float):
-    """Exact motion over one step at constant speed and lateral acceleration u.
+def integrate_arc(x, y, psi, cos_psi, sin_psi, speed, u, dt: float):
+    """Exact motion over one step at constant speed v and lateral acceleration u.
 
-    x' = v cos psi, y' = v sin psi, psi' = u / v: a circular arc of radius v^2/|u|, or a
-    straight line when u = 0. Returns the new positions (B, 2) and wrapped headings (B,).
+    x' = v cos psi, y' = v sin psi, psi' = u / v: a circular arc of radius v^2/|u| (a straight
+    line when u = 0). Its chord has length v dt sinc(d/2) along the mid-step heading
+    psi + d/2, d = u dt / v. The heading's (cos, sin) is carried and rotated by d/2 twice,
+    so a step costs two trigonometric calls per player.
+    Returns the new x, y, wrapped psi, cos psi and sin psi.
     """
-    omega = u / speed  # turn rate (rad/s)
-    new_psi = psi + omega * dt
-    straight = np.abs(omega * dt) < 1e-9
-    safe_omega = np.where(straight, 1.0, omega)
-    radius = speed / safe_omega
-    dx_arc = radius * (np.sin(new_psi) - np.sin(psi))
-    dy_arc = -radius * (np.cos(new_psi) - np.cos(psi))
-    dx = np.where(straight, speed * dt * np.cos(psi), dx_arc)
-    dy = np.where(straight, speed * dt * np.sin(psi), dy_arc)
-    return np.stack([xy[:, 0] + dx, xy[:, 1] + dy], axis=1), wrap_angle(new_psi)
+    half = (0.5 * dt) * u / speed
+    sin_h, cos_h = np.sin(half), np.cos(half)
+    sinc_h = np.divide(sin_h, half, out=np.ones_like(half), where=half != 0)
+    chord = (speed * dt) * sinc_h
+    cos_mid = cos_psi * cos_h - sin_psi * sin_h
+    sin_mid = sin_psi * cos_h + cos_psi * sin_h
+    cos_new = cos_mid * cos_h - sin_mid * sin_h
+    sin_new = sin_mid * cos_h + cos_mid * sin_h
+    return x + chord * cos_mid, y + chord * sin_mid, wrap_angle(psi + 2.0 * half), cos_new, sin_new
 
 
-def min_distance_over_step(p0: np.ndarray, p1: np.ndarray, e0: np.ndarray, e1: np.ndarray) -> np.ndarray:
-    """Minimum distance between two players whose positions move linearly from *0 to *1."""
-    d0 = e0 - p0
-    delta = (e1 - p1) - d0
-    denom = np.einsum("ij,ij->i", delta, delta)
-    s = np.where(denom > 0, -np.einsum("ij,ij->i", d0, delta) / np.where(denom > 0, denom, 1.0), 0.0)
-    s = np.clip(s, 0.0, 1.0)
-    closest = d0 + s[:, None] * delta
-    return np.sqrt(np.einsum("ij,ij->i", closest, closest))
+def min_distance_over_step(dx0, dy0, dx1, dy1) -> np.ndarray:
+    """Minimum distance over a step of two players whose relative position (evader minus
+    pursuer) moves linearly from (dx0, dy0) to (dx1, dy1)."""
+    ddx, ddy = dx1 - dx0, dy1 - dy0
+    denom = np.maximum(ddx * ddx + ddy * ddy, 1e-300)
+    s = np.minimum(np.maximum(-(dx0 * ddx + dy0 * ddy) / denom, 0.0), 1.0)
+    cx, cy = dx0 + s * ddx, dy0 + s * ddy
+    return np.sqrt(cx * cx + cy * cy)
 
 
 @dataclass
@@ -122,12 +143,12 @@ class PEECGame:
     alpha_A c_p, +capture on capture, -shot when shot; evader +alpha_T dt - alpha_B
     [boundary] - alpha_A c_e, -capture when captured.
 
-    **Start.** ``reset(seeds)`` gives each episode its own ``numpy.random.Generator`` seeded
-    from its episode seed, which draws, always in this order, rho ~ U(speed_ratio), r_sh ~
-    U(shooting_radius), the key of its shot draws, then both initial states (uniform
-    positions and headings, redrawn until the players are ``min_initial_distance`` apart).
-    Pinned values replace draws without shifting the others, so one episode seed gives the
-    same start whatever is pinned. Episodes that end stay frozen until reset individually.
+    **Start.** ``reset(seeds)`` gives each episode its own random stream keyed by its episode
+    seed (:func:`episode_uniforms`), which draws rho ~ U(speed_ratio), r_sh ~
+    U(shooting_radius), both initial states (uniform positions and headings, redrawn until the
+    players are ``min_initial_distance`` apart) and every shot draw. Pinned values replace
+    draws without shifting the others, so one episode seed gives the same start whatever is
+    pinned. Episodes that end stay frozen (inactive) until reset individually.
     """
 
     def __init__(self, num_episodes: int, game: GameConfig | None = None, rewards: RewardConfig | None = None):
@@ -137,43 +158,56 @@ class PEECGame:
         self.rewards = rewards or RewardConfig()
         self.num_episodes = n = num_episodes
         self.max_steps = self.config.max_steps
-        self.pursuer_xy = np.zeros((n, 2))
-        self.pursuer_psi = np.zeros(n)
-        self.evader_xy = np.zeros((n, 2))
-        self.evader_psi = np.zeros(n)
-        self.speed_ratio = np.ones(n)
+        # Player states with a player axis first: row PURSUER, row EVADER; (2, B) each.
+        self.x, self.y, self.psi = np.zeros((2, n)), np.zeros((2, n)), np.zeros((2, n))
+        self.cos_psi, self.sin_psi = np.ones((2, n)), np.zeros((2, n))  # carried with psi (see integrate_arc)
+        self.speed = np.full((2, n), self.config.reference_speed)       # (v_p, v_e)
+        self.speed_ratio = np.ones(n)  # rho = v_e / v_p
         self.shooting_radius = np.full(n, self.config.shooting_radius[0])
         self.step_count = np.zeros(n, dtype=np.int64)  # t, in steps
         self.outcome = np.full(n, TIMEOUT, dtype=np.int8)  # not started counts as over
         self.seeds = np.zeros(n, dtype=np.int64)
-        self.shot_keys = np.zeros(n, dtype=_U64)
+        self.keys = np.zeros(n, dtype=_U64)
 
     # -- state -----------------------------------------------------------------------------
 
-    @property
-    def pursuer_speed(self) -> np.ndarray:
-        return np.full(self.num_episodes, self.config.reference_speed)
-
-    @property
-    def evader_speed(self) -> np.ndarray:
-        return self.speed_ratio * self.config.reference_speed
+    def _state(self, player: int) -> np.ndarray:
+        return np.column_stack([self.x[player], self.y[player], self.psi[player]])
 
     @property
     def pursuer_state(self) -> np.ndarray:
-        """(B, 3): x, y, psi."""
-        return np.column_stack([self.pursuer_xy, self.pursuer_psi])
+        """(B, 3): x, y, psi (a copy)."""
+        return self._state(PURSUER)
 
     @property
     def evader_state(self) -> np.ndarray:
-        """(B, 3): x, y, psi."""
-        return np.column_stack([self.evader_xy, self.evader_psi])
+        """(B, 3): x, y, psi (a copy)."""
+        return self._state(EVADER)
+
+    @property
+    def pursuer_xy(self) -> np.ndarray:
+        """(B, 2) positions (a copy)."""
+        return np.column_stack([self.x[PURSUER], self.y[PURSUER]])
+
+    @property
+    def evader_xy(self) -> np.ndarray:
+        return np.column_stack([self.x[EVADER], self.y[EVADER]])
+
+    @property
+    def pursuer_psi(self) -> np.ndarray:
+        return self.psi[PURSUER]
+
+    @property
+    def evader_psi(self) -> np.ndarray:
+        return self.psi[EVADER]
 
     @property
     def done(self) -> np.ndarray:
         return self.outcome != RUNNING
 
     def distance(self) -> np.ndarray:
-        return np.linalg.norm(self.evader_xy - self.pursuer_xy, axis=1)
+        dx, dy = self.x[EVADER] - self.x[PURSUER], self.y[EVADER] - self.y[PURSUER]
+        return np.sqrt(dx * dx + dy * dy)
 
     # -- reset -----------------------------------------------------------------------------
 
@@ -192,47 +226,57 @@ class PEECGame:
         ``speed_ratio``, ``shooting_radius`` (scalars or one value per slot) and
         ``pursuer_state`` / ``evader_state`` ((3,) or (k, 3): x, y, psi) pin a scenario.
         """
+        cfg = self.config
         idx = np.arange(self.num_episodes) if indices is None else np.atleast_1d(np.asarray(indices, dtype=np.int64))
-        seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), idx.shape)
+        k = len(idx)
+        seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), (k,)).copy()
         if np.any(seeds < 0):
             raise ValueError("episode seeds must be >= 0")
-        k = len(idx)
-        pins = {
-            "rho": None if speed_ratio is None else np.broadcast_to(np.asarray(speed_ratio, float), (k,)),
-            "r_sh": None if shooting_radius is None else np.broadcast_to(np.asarray(shooting_radius, float), (k,)),
-            "p": None if pursuer_state is None else np.broadcast_to(np.asarray(pursuer_state, float), (k, 3)),
-            "e": None if evader_state is None else np.broadcast_to(np.asarray(evader_state, float), (k, 3)),
-        }
-        cfg = self.config
-        for j, (slot, seed) in enumerate(zip(idx, seeds)):
-            rng = np.random.default_rng(int(seed))
-            rho = rng.uniform(*cfg.speed_ratio)
-            r_sh = rng.uniform(*cfg.shooting_radius)
-            key = rng.integers(0, 2**63, dtype=np.int64)
-            p, e = self._draw_start(rng, None if pins["p"] is None else pins["p"][j],
-                                    None if pins["e"] is None else pins["e"][j])
-            self.speed_ratio[slot] = rho if pins["rho"] is None else pins["rho"][j]
-            self.shooting_radius[slot] = r_sh if pins["r_sh"] is None else pins["r_sh"][j]
-            self.shot_keys[slot] = _U64(key)
-            self.pursuer_xy[slot], self.pursuer_psi[slot] = p[:2], wrap_angle(p[2])
-            self.evader_xy[slot], self.evader_psi[slot] = e[:2], wrap_angle(e[2])
-            self.seeds[slot] = seed
+        keys = episode_keys(seeds)
+        params = episode_uniforms(keys[:, None], np.array([_DRAW_SPEED_RATIO, _DRAW_SHOOTING_RADIUS])[None, :])
+        rho = _scale(params[:, 0], *cfg.speed_ratio) if speed_ratio is None else speed_ratio
+        r_sh = _scale(params[:, 1], *cfg.shooting_radius) if shooting_radius is None else shooting_radius
+        start = self._draw_starts(keys, pursuer_state, evader_state)  # (k, 6)
+        psi = wrap_angle(start[:, [2, 5]].T)
+        self.x[:, idx], self.y[:, idx], self.psi[:, idx] = start[:, [0, 3]].T, start[:, [1, 4]].T, psi
+        self.cos_psi[:, idx], self.sin_psi[:, idx] = np.cos(psi), np.sin(psi)
+        self.speed_ratio[idx] = rho
+        self.speed[EVADER, idx] = self.speed_ratio[idx] * cfg.reference_speed
+        self.shooting_radius[idx] = r_sh
+        self.seeds[idx] = seeds
+        self.keys[idx] = keys
         self.step_count[idx] = 0
         self.outcome[idx] = RUNNING
 
-    def _draw_start(self, rng: np.random.Generator, pursuer, evader):
+    def _draw_starts(self, keys, pursuer_state, evader_state) -> np.ndarray:
+        """(k, 6) start states: uniform positions and headings, redrawn until the players are
+        ``min_initial_distance`` apart; attempts are drawn in blocks of four for all episodes."""
         cfg = self.config
-        low = np.array([0.0, 0.0, -np.pi])
-        high = np.array([cfg.width, cfg.height, np.pi])
-        for _ in range(10_000):
-            p = rng.uniform(low, high)
-            e = rng.uniform(low, high)
-            if pursuer is not None:
-                p = np.asarray(pursuer, float)
-            if evader is not None:
-                e = np.asarray(evader, float)
-            if (pursuer is not None and evader is not None) or np.hypot(*(e[:2] - p[:2])) >= cfg.min_initial_distance:
-                return p, e
+        k = len(keys)
+        block = 4
+        low = np.tile([0.0, 0.0, -np.pi], 2 * block)
+        high = np.tile([cfg.width, cfg.height, np.pi], 2 * block)
+        pins_p = None if pursuer_state is None else np.broadcast_to(np.asarray(pursuer_state, float), (k, 3))
+        pins_e = None if evader_state is None else np.broadcast_to(np.asarray(evader_state, float), (k, 3))
+        start = np.empty((k, 6))
+        pending = np.arange(k)
+        for first in range(0, _MAX_START_ATTEMPTS, block):
+            counters = _DRAW_START + 6 * first + np.arange(6 * block)
+            cand = _scale(episode_uniforms(keys[pending, None], counters[None, :]), low, high)
+            cand = cand.reshape(len(pending), block, 6)
+            if pins_p is not None:
+                cand[:, :, :3] = pins_p[pending, None, :]
+            if pins_e is not None:
+                cand[:, :, 3:] = pins_e[pending, None, :]
+            ok = np.hypot(cand[..., 3] - cand[..., 0], cand[..., 4] - cand[..., 1]) >= cfg.min_initial_distance
+            if pins_p is not None and pins_e is not None:
+                ok[:] = True  # a fully pinned start is taken as given
+            found = ok.any(axis=1)
+            first_ok = ok.argmax(axis=1)
+            start[pending[found]] = cand[found, first_ok[found]]
+            pending = pending[~found]
+            if len(pending) == 0:
+                return start
         raise ValueError("no start state with the players min_initial_distance apart; the map is too small")
 
     # -- step ------------------------------------------------------------------------------
@@ -242,50 +286,68 @@ class PEECGame:
         cfg, rw = self.config, self.rewards
         n = self.num_episodes
         active = self.outcome == RUNNING
-        a_p = np.clip(np.broadcast_to(np.asarray(steer_pursuer, float).reshape(-1), (n,)), -1.0, 1.0)
-        a_e = np.clip(np.broadcast_to(np.asarray(steer_evader, float).reshape(-1), (n,)), -1.0, 1.0)
-        q = np.broadcast_to(np.asarray(query).reshape(-1), (n,)).astype(bool) & active
-        U, dt = cfg.lateral_acceleration, cfg.dt
+        all_active = bool(active.all())
+        steer = np.empty((2, n))
+        steer[PURSUER] = steer_pursuer
+        steer[EVADER] = steer_evader
+        steer = np.minimum(np.maximum(steer, -1.0), 1.0)  # (2, B): a_p, a_e
+        q = np.broadcast_to(np.asarray(query).reshape(-1), (n,)).astype(bool)
+        if not all_active:
+            q &= active
+        dt, W, H = cfg.dt, cfg.width, cfg.height
 
-        # 1. both players move; positions outside the map are clipped onto its edge.
-        p0, e0 = self.pursuer_xy, self.evader_xy
-        p1, psi_p = integrate_arc(p0, self.pursuer_psi, self.pursuer_speed, a_p * U, dt)
-        e1, psi_e = integrate_arc(e0, self.evader_psi, self.evader_speed, a_e * U, dt)
-        upper = np.array([cfg.width, cfg.height])
-        p1c, e1c = np.clip(p1, 0.0, upper), np.clip(e1, 0.0, upper)
-        hit_p = np.any(p1c != p1, axis=1) & active
-        hit_e = np.any(e1c != e1, axis=1) & active
+        # 1. both players move along exact arcs; positions outside the map are clipped onto its edge.
+        x0, y0 = self.x, self.y
+        x1, y1, psi1, cos1, sin1 = integrate_arc(
+            x0, y0, self.psi, self.cos_psi, self.sin_psi, self.speed, steer * cfg.lateral_acceleration, dt)
+        xc, yc = np.minimum(np.maximum(x1, 0.0), W), np.minimum(np.maximum(y1, 0.0), H)
+        hit = (xc != x1) | (yc != y1)  # (2, B)
 
-        # 2. capture by the minimum distance over the step.
-        min_dist = min_distance_over_step(p0, p1c, e0, e1c)
-        distance = np.linalg.norm(e1c - p1c, axis=1)
-        capture = active & (min_dist < cfg.capture_radius)
+        # 2. capture by the minimum distance over the step (positions linearly interpolated).
+        dx1, dy1 = xc[EVADER] - xc[PURSUER], yc[EVADER] - yc[PURSUER]
+        min_dist = min_distance_over_step(x0[EVADER] - x0[PURSUER], y0[EVADER] - y0[PURSUER], dx1, dy1)
+        distance = np.sqrt(dx1 * dx1 + dy1 * dy1)
+        capture = min_dist < cfg.capture_radius
+        if not all_active:
+            capture &= active
 
         # 3. a query (not in a capture step) is shot with probability 2^(-r / r_sh).
         asks = q & ~capture
-        p_shot = np.exp2(-distance / self.shooting_radius)
-        shot = asks & (shot_uniforms(self.shot_keys, self.step_count) < p_shot)
+        shot = np.zeros(n, dtype=bool)
+        asking = np.flatnonzero(asks)
+        if len(asking):
+            p_shot = np.exp2(-distance[asking] / self.shooting_radius[asking])
+            draw = episode_uniforms(self.keys[asking], _DRAW_SHOT + self.step_count[asking])
+            shot[asking] = draw < p_shot
         observed = asks & ~shot
 
         # 4. timeout at t+1 = T/dt.
         new_t = self.step_count + active
-        timeout = active & ~capture & ~shot & (new_t >= self.max_steps)
+        timeout = ~capture & ~shot & (new_t >= self.max_steps)
+        if not all_active:
+            timeout &= active
 
-        outcome = np.where(capture, CAPTURE, np.where(shot, SHOT, np.where(timeout, TIMEOUT, RUNNING)))
-        outcome = np.where(active, outcome, self.outcome).astype(np.int8)
+        outcome = self.outcome.copy()
+        outcome[capture] = CAPTURE
+        outcome[shot] = SHOT
+        outcome[timeout] = TIMEOUT
 
-        cost_p = np.where(active, np.abs(a_p), 0.0)
-        cost_e = np.where(active, np.abs(a_e), 0.0)
-        r_p = (-rw.time * dt - rw.query * q - rw.boundary * hit_p - rw.acceleration * cost_p
-               + rw.capture * capture - rw.shot * shot)
-        r_e = rw.time * dt - rw.boundary * hit_e - rw.acceleration * cost_e - rw.capture * capture
-        r_p, r_e = np.where(active, r_p, 0.0), np.where(active, r_e, 0.0)
+        cost = np.abs(steer)  # (2, B): c_p, c_e
+        r_p = (-rw.time * dt) - rw.query * q - rw.boundary * hit[PURSUER] - rw.acceleration * cost[PURSUER]
+        r_p += rw.capture * capture - rw.shot * shot
+        r_e = (rw.time * dt) - rw.boundary * hit[EVADER] - rw.acceleration * cost[EVADER] - rw.capture * capture
 
-        # Only running episodes move.
-        self.pursuer_xy = np.where(active[:, None], p1c, p0)
-        self.evader_xy = np.where(active[:, None], e1c, e0)
-        self.pursuer_psi = np.where(active, psi_p, self.pursuer_psi)
-        self.evader_psi = np.where(active, psi_e, self.evader_psi)
+        if all_active:
+            self.x, self.y, self.psi, self.cos_psi, self.sin_psi = xc, yc, psi1, cos1, sin1
+        else:  # only running episodes move; the ended ones are frozen and earn nothing
+            self.x, self.y = np.where(active, xc, x0), np.where(active, yc, y0)
+            self.psi = np.where(active, psi1, self.psi)
+            self.cos_psi, self.sin_psi = np.where(active, cos1, self.cos_psi), np.where(active, sin1, self.sin_psi)
+            hit &= active
+            r_p, r_e = r_p * active, r_e * active
+            cost *= active
+            distance = np.where(active, distance, self.distance())
+            min_dist = np.where(active, min_dist, np.nan)
         self.step_count = new_t
         self.outcome = outcome
 
@@ -299,10 +361,10 @@ class PEECGame:
             query=q,
             shot=shot,
             observed=observed,
-            distance=np.where(active, distance, self.distance()),
-            min_distance=np.where(active, min_dist, np.nan),
-            hit_boundary_pursuer=hit_p,
-            hit_boundary_evader=hit_e,
-            steering_cost_pursuer=cost_p,
-            steering_cost_evader=cost_e,
+            distance=distance,
+            min_distance=min_dist,
+            hit_boundary_pursuer=hit[PURSUER],
+            hit_boundary_evader=hit[EVADER],
+            steering_cost_pursuer=cost[PURSUER],
+            steering_cost_evader=cost[EVADER],
         )

@@ -38,6 +38,8 @@ OBSERVATION_FIELDS = (
 )
 OBSERVATION_DIM = len(OBSERVATION_FIELDS)
 FIELD = {name: i for i, name in enumerate(OBSERVATION_FIELDS)}
+#: sigma / W is clipped to this in observations (beyond the map diagonal it says nothing more).
+SIGMA_MAX = 2.0
 
 
 def observation_bounds(game: GameConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -46,7 +48,7 @@ def observation_bounds(game: GameConfig) -> tuple[np.ndarray, np.ndarray]:
     high = np.ones(OBSERVATION_DIM, dtype=np.float32)
     for name in ("own_cos_psi", "own_sin_psi", "opponent_cos_psi", "opponent_sin_psi"):
         low[FIELD[name]] = -1.0
-    high[FIELD["sigma"]] = np.inf
+    high[FIELD["sigma"]] = SIGMA_MAX
     high[FIELD["pursuer_speed"]] = 1.0
     high[FIELD["evader_speed"]] = game.speed_ratio[1]
     high[FIELD["capture_radius"]] = game.capture_radius / game.width
@@ -151,7 +153,7 @@ class Mediator:
         obs[:, 7] = np.sin(last_opponent[:, 2])
         obs[:, 8] = self.elapsed_steps() / horizon_steps
         obs[:, 9:11] = est_xy / scale
-        obs[:, 11] = sigma / cfg.width
+        obs[:, 11] = np.clip(sigma / cfg.width, 0.0, SIGMA_MAX)
         obs[:, 12] = g.step_count / horizon_steps
         obs[:, 13] = self.observed_now
         obs[:, 14] = 1.0

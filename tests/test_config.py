@@ -1,0 +1,100 @@
+"""Typed configuration: SPEC defaults, TOML files, --set overrides and their errors."""
+
+import math
+
+import pytest
+
+from peecctl.core.config import (
+    PEECConfig,
+    config_hash,
+    flatten,
+    load_config,
+    parse_override,
+    to_dict,
+)
+from peecctl.core.errors import ConfigError
+
+
+def test_defaults_are_specs_values():
+    c = PEECConfig()
+    assert (c.game.width, c.game.height, c.game.dt, c.game.horizon) == (1000, 1000, 1, 1000)
+    assert c.game.reference_speed == pytest.approx(7.7167, abs=1e-4)
+    assert c.game.speed_ratio == (0.1, 4.0) and c.game.shooting_radius == (25.0, 100.0)
+    assert c.game.lateral_acceleration == pytest.approx(0.9 * math.pi)
+    assert c.game.capture_radius == 25 and c.game.min_initial_distance == 100 and c.game.max_steps == 1000
+    r = c.rewards
+    assert (r.time, r.query, r.boundary, r.acceleration, r.capture, r.shot) == (0.5, 0, 10, 0.5, 1000, 100)
+    p = c.agents.pursuer
+    assert (p.hidden_dim, p.lr, p.gamma, p.batch_size, p.replay_size) == (256, 3e-4, 0.99, 32, 1_000_000)
+    assert (p.td3.tau, p.td3.policy_noise, p.td3.noise_clip, p.td3.policy_delay, p.td3.exploration_noise) == (
+        0.005, 0.2, 0.5, 5, 0.1)
+    assert (p.ppo.clip, p.ppo.gae_lambda) == (0.2, 0.95)
+    assert (c.training.episodes, c.training.validate_every, c.training.validation_episodes) == (20_000, 250, 50)
+    assert c.evaluation.episodes == 500
+
+
+def test_toml_file_then_overrides(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[game]\ncapture_radius = 30\nshooting_radius = [40, 60]\n[agents.pursuer]\nmemory = "none"\n')
+    c = load_config(f, ["game.capture_radius=35", "agents.evader.opponent_model.enabled=false",
+                        "game.speed_ratio=2"])
+    assert c.game.capture_radius == 35.0 and c.game.shooting_radius == (40.0, 60.0)
+    assert c.agents.pursuer.memory == "none" and c.agents.evader.memory == "lstm"
+    assert c.agents.evader.opponent_model.enabled is False
+    assert c.game.speed_ratio == (2.0, 2.0)  # a single number pins the parameter
+
+
+def test_unknown_key_names_the_valid_keys_of_its_section():
+    with pytest.raises(ConfigError) as e:
+        load_config(None, ["game.capture_raduis=30"])
+    assert "game.capture_raduis" in str(e.value) and "capture_radius" in str(e.value) and "dt" in str(e.value)
+    with pytest.raises(ConfigError, match="valid keys of the top level: game, rewards"):
+        load_config(None, ["gmae.dt=1"])
+
+
+@pytest.mark.parametrize(
+    "override, fragment",
+    [
+        ("game.capture_radius=-5", "game.capture_radius = -5.0 is out of range: allowed > 0"),
+        ("game.dt=0", "game.dt = 0.0 is out of range: allowed > 0"),
+        ("game.speed_ratio=[4, 0.5]", "upside down"),
+        ("game.shooting_radius=[-1, 10]", "game.shooting_radius[0] = -1.0 is out of range"),
+        ("training.episodes=2.5", "must be an integer"),
+        ("game.width=wide", "must be a number"),
+        ("agents.pursuer.memory=gru", "one of lstm, none"),
+        ("agents.pursuer.opponent_model.enabled=3", "must be true or false"),
+        ("agents.pursuer.td3.tau=2", "allowed > 0 and <= 1"),
+        ("game=3", "'game' is a section"),
+        ("nokey", "must look like section.key=value"),
+    ],
+)
+def test_bad_values_name_the_key_and_the_allowed_range(override, fragment):
+    with pytest.raises(ConfigError) as e:
+        load_config(None, [override])
+    assert fragment in str(e.value)
+    assert e.value.exit_code == 2
+
+
+def test_bad_toml_file_is_a_config_error(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("[game\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(f)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_override_values_are_read_as_toml():
+    assert parse_override("a.b=1") == {"a": {"b": 1}}
+    assert parse_override("a.b = true") == {"a": {"b": True}}
+    assert parse_override("a.b=none") == {"a": {"b": "none"}}
+    assert parse_override("a.b.c=[1, 2]") == {"a": {"b": {"c": [1, 2]}}}
+
+
+def test_flatten_and_hash():
+    flat = flatten(PEECConfig())
+    assert flat["game.capture_radius"] == 25.0 and flat["agents.pursuer.td3.policy_delay"] == 5
+    assert flat["game.speed_ratio"] == [0.1, 4.0]
+    assert config_hash(PEECConfig()) == config_hash(load_config())
+    assert config_hash(PEECConfig()) != config_hash(load_config(None, ["game.dt=2"]))
+    assert to_dict(load_config(None, ["game.dt=2"]))["game"]["dt"] == 2.0
