@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from peecctl.core.config import GameConfig
-from peecctl.core.game import PEECGame, StepInfo
+from peecctl.core.game import EVADER, PURSUER, PEECGame, StepInfo
 
 #: The internal state, one float per name, in this order (SPEC section 3).
 OBSERVATION_FIELDS = (
@@ -125,39 +125,39 @@ class Mediator:
         with sigma 0. When the opponent was just observed (t = t0), the estimate is the
         observation itself with sigma 0, whatever a model says.
         """
-        g = self.game
         return (
-            self._build(g.pursuer_state, self.last_evader_state, pursuer_estimate),
-            self._build(g.evader_state, self.last_pursuer_state, evader_estimate),
+            self._build(PURSUER, self.last_evader_state, pursuer_estimate),
+            self._build(EVADER, self.last_pursuer_state, evader_estimate),
         )
 
-    def _build(self, own: np.ndarray, last_opponent: np.ndarray, estimate: OpponentEstimate | None) -> np.ndarray:
+    def _build(self, player: int, last_opponent: np.ndarray, estimate: OpponentEstimate | None) -> np.ndarray:
         g, cfg = self.game, self.game.config
         n = g.num_episodes
-        scale = np.array([cfg.width, cfg.height])
-        just_seen = self.elapsed_steps() == 0
-        if estimate is None:
-            est_xy, sigma = last_opponent[:, :2], np.zeros(n)
-        else:
-            est_xy = np.clip(np.asarray(estimate.position, float), 0.0, scale)
-            sigma = np.asarray(estimate.sigma, float)
-            est_xy = np.where(just_seen[:, None], last_opponent[:, :2], est_xy)
-            sigma = np.where(just_seen, 0.0, sigma)
-        horizon_steps = g.max_steps
+        inv_w, inv_h = 1.0 / cfg.width, 1.0 / cfg.height
+        elapsed = self.elapsed_steps()
         obs = np.empty((n, OBSERVATION_DIM), dtype=np.float32)
-        obs[:, 0:2] = own[:, :2] / scale
-        obs[:, 2] = np.cos(own[:, 2])
-        obs[:, 3] = np.sin(own[:, 2])
-        obs[:, 4:6] = last_opponent[:, :2] / scale
+        obs[:, 0] = g.x[player] * inv_w
+        obs[:, 1] = g.y[player] * inv_h
+        obs[:, 2] = g.cos_psi[player]
+        obs[:, 3] = g.sin_psi[player]
+        obs[:, 4] = last_opponent[:, 0] * inv_w
+        obs[:, 5] = last_opponent[:, 1] * inv_h
         obs[:, 6] = np.cos(last_opponent[:, 2])
         obs[:, 7] = np.sin(last_opponent[:, 2])
-        obs[:, 8] = self.elapsed_steps() / horizon_steps
-        obs[:, 9:11] = est_xy / scale
-        obs[:, 11] = np.clip(sigma / cfg.width, 0.0, SIGMA_MAX)
-        obs[:, 12] = g.step_count / horizon_steps
+        obs[:, 8] = elapsed / g.max_steps
+        if estimate is None:
+            obs[:, 9:11] = obs[:, 4:6]
+            obs[:, 11] = 0.0
+        else:
+            just_seen = elapsed == 0
+            position = np.asarray(estimate.position, float)
+            obs[:, 9] = np.where(just_seen, obs[:, 4], np.clip(position[:, 0] * inv_w, 0.0, 1.0))
+            obs[:, 10] = np.where(just_seen, obs[:, 5], np.clip(position[:, 1] * inv_h, 0.0, 1.0))
+            obs[:, 11] = np.where(just_seen, 0.0, np.clip(np.asarray(estimate.sigma, float) * inv_w, 0.0, SIGMA_MAX))
+        obs[:, 12] = g.step_count / g.max_steps
         obs[:, 13] = self.observed_now
         obs[:, 14] = 1.0
         obs[:, 15] = g.speed_ratio
-        obs[:, 16] = cfg.capture_radius / cfg.width
-        obs[:, 17] = g.shooting_radius / cfg.width
+        obs[:, 16] = cfg.capture_radius * inv_w
+        obs[:, 17] = g.shooting_radius * inv_w
         return obs
