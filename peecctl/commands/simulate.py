@@ -14,9 +14,9 @@ from peecctl.commands._common import (
     render,
     resolve_config,
 )
-from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
 from peecctl.core.errors import UsageError
-from peecctl.core.simulation import episode_seeds, outcome_summary, play_episodes
+from peecctl.core.simulation import outcome_summary
+from peecctl.core.simulation import simulate as simulate_episodes
 
 
 def simulate(
@@ -37,8 +37,7 @@ def simulate(
     if query_every < 0:
         raise UsageError("--query-every must be >= 0 (0 means never)")
     cfg = resolve_config(config, set_)
-    seeds = episode_seeds(seed, episodes, "simulate")
-    records = play_episodes(cfg, seeds, ScriptedPursuer(query_every, cfg.game), ScriptedEvader())
+    records = simulate_episodes(cfg, episodes, seed, query_every)
     summary = {"seed": seed, "query_every": query_every, **outcome_summary(records)}
     if as_json:
         print_json(summary)

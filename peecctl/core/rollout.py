@@ -1,0 +1,168 @@
+"""Two players and the Mediator stepping the batched game: one step, or whole episodes to records.
+
+Training, validation, held-out evaluation and ``peecctl simulate`` all move the game through
+:func:`step_players`, so every one of them builds observations and opponent estimates the
+same way:
+
+1. both players act on their internal states of step t;
+2. the game steps to t+1;
+3. each player's opponent model predicts the opponent at t+1 from what it knew before this
+   step's observation (last observed state at t0, t+1 - t0, own state at t+1), so a query's
+   answer is the model's target, never its input;
+4. the Mediator records what a survived query revealed and builds the internal states of
+   t+1 (the estimate is replaced by the observation itself where one just arrived).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import pandas as pd
+
+from peecctl.core.config import PEECConfig
+from peecctl.core.game import OUTCOME_NAMES, PEECGame, StepInfo
+from peecctl.core.mediator import FIELD, Mediator, OpponentEstimate
+
+
+class Player(Protocol):
+    """What the rollout needs of a player (learned or scripted), for B lanes at once."""
+
+    def begin(self, lanes: int) -> None:
+        """Fresh memory for a new batch of ``lanes`` episodes."""
+
+    def reset_lanes(self, mask: np.ndarray) -> None:
+        """Zero the memory of the lanes in ``mask`` (B,) bool: they start new episodes."""
+
+    def estimate(self, inputs: dict[str, np.ndarray]) -> OpponentEstimate | None:
+        """The opponent model's estimate from ``Mediator.opponent_model_inputs``, or None."""
+
+    def act(self, obs: np.ndarray, deterministic: bool):
+        """Evader: steering (B,). Pursuer: (steering (B,), query (B,))."""
+
+
+class ScriptedPlayer:
+    """A memoryless policy ``f(obs)`` as a :class:`Player` (no opponent model)."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def begin(self, lanes: int) -> None:
+        pass
+
+    def reset_lanes(self, mask) -> None:
+        pass
+
+    def estimate(self, inputs) -> None:
+        return None
+
+    def act(self, obs, deterministic: bool):
+        return self.policy(obs)
+
+
+@dataclass
+class Step:
+    """What :func:`step_players` did: the game's info, the actions, the estimates and the
+    internal states of t+1."""
+
+    info: StepInfo
+    steer_pursuer: np.ndarray
+    steer_evader: np.ndarray
+    query: np.ndarray
+    pursuer_estimate: OpponentEstimate | None
+    evader_estimate: OpponentEstimate | None
+    next_obs_pursuer: np.ndarray
+    next_obs_evader: np.ndarray
+
+
+def step_players(game: PEECGame, mediator: Mediator, pursuer: Player, evader: Player,
+                 obs_pursuer: np.ndarray, obs_evader: np.ndarray, deterministic: bool) -> Step:
+    """One step of both players and the game (see the module docstring for the order)."""
+    steer_p, query = pursuer.act(obs_pursuer, deterministic)
+    steer_e = evader.act(obs_evader, deterministic)
+    info = game.step(steer_p, steer_e, query)
+    estimate_p = pursuer.estimate(mediator.opponent_model_inputs("pursuer"))
+    estimate_e = evader.estimate(mediator.opponent_model_inputs("evader"))
+    mediator.update(info)
+    next_p, next_e = mediator.observations(estimate_p, estimate_e)
+    return Step(info, np.asarray(steer_p), np.asarray(steer_e), np.asarray(query), estimate_p, estimate_e,
+                next_p, next_e)
+
+
+def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *, deterministic: bool = True,
+                  pins: dict | None = None, series: bool = False) -> pd.DataFrame:
+    """Play one episode per seed, all in one batch, until every episode has ended.
+
+    ``pins`` (keyword arguments of :meth:`PEECGame.reset`) fix parameters for every episode.
+    Returns one row per episode with the store's episode columns: seed, speed_ratio,
+    shooting_radius, outcome, length (steps), queries, query_steps (the steps t at which the
+    pursuer queried), query_distances (m, after the move), pursuer_payoff and evader_payoff
+    (undiscounted sums), steering_cost_pursuer/evader (per-step means); with ``series`` also
+    sigma_pursuer / sigma_evader (the sigma in metres each player saw in its internal state at
+    steps 1..T_f, 0 just after an observation, NaN for a player without opponent model) and,
+    in ``extra``, the pursuer's per-step estimate error (m) and t - t0 (steps).
+    """
+    seeds = np.asarray(seeds, dtype=np.int64)
+    n = len(seeds)
+    game = PEECGame(n, config.game, config.rewards)
+    game.reset(seeds, **(pins or {}))
+    mediator = Mediator(game)
+    mediator.reset()
+    pursuer.begin(n)
+    evader.begin(n)
+    obs_p, obs_e = mediator.observations()
+    payoff_p, payoff_e = np.zeros(n), np.zeros(n)
+    cost_p, cost_e = np.zeros(n), np.zeros(n)
+    query_steps: list[np.ndarray] = []      # per step: (B,) bool
+    query_distance: list[np.ndarray] = []   # per step: (B,) m
+    sigmas_p, sigmas_e, errors, elapsed = [], [], [], []
+    while not game.done.all():
+        t_before = game.step_count.copy()
+        step = step_players(game, mediator, pursuer, evader, obs_p, obs_e, deterministic)
+        info = step.info
+        payoff_p += info.reward_pursuer
+        payoff_e += info.reward_evader
+        cost_p += info.steering_cost_pursuer
+        cost_e += info.steering_cost_evader
+        query_steps.append(np.where(info.query, t_before, -1))
+        query_distance.append(info.distance)
+        if series:
+            sigmas_p.append(_seen_sigma(step.pursuer_estimate, step.next_obs_pursuer, config.game.width))
+            sigmas_e.append(_seen_sigma(step.evader_estimate, step.next_obs_evader, config.game.width))
+            truth = game.evader_xy
+            guess = truth if step.pursuer_estimate is None else step.pursuer_estimate.position
+            errors.append(np.linalg.norm(np.asarray(guess) - truth, axis=1))
+            elapsed.append(t_before + 1 - mediator.t0)
+        obs_p, obs_e = step.next_obs_pursuer, step.next_obs_evader
+    length = game.step_count.copy()
+    asked = np.array(query_steps)           # (steps, B), -1 where no query
+    distances = np.array(query_distance)    # (steps, B)
+    rows = {
+        "seed": seeds,
+        "speed_ratio": game.speed_ratio.copy(),
+        "shooting_radius": game.shooting_radius.copy(),
+        "outcome": [OUTCOME_NAMES[o] for o in game.outcome],
+        "length": length,
+        "queries": (asked >= 0).sum(axis=0),
+        "query_steps": [asked[asked[:, i] >= 0, i].tolist() for i in range(n)],
+        "query_distances": [distances[asked[:, i] >= 0, i].tolist() for i in range(n)],
+        "pursuer_payoff": payoff_p,
+        "evader_payoff": payoff_e,
+        "steering_cost_pursuer": cost_p / length,
+        "steering_cost_evader": cost_e / length,
+    }
+    if series:
+        sp, se, err, el = (np.array(x) for x in (sigmas_p, sigmas_e, errors, elapsed))
+        rows["sigma_pursuer"] = [sp[: length[i], i].astype(np.float32) for i in range(n)]
+        rows["sigma_evader"] = [se[: length[i], i].astype(np.float32) for i in range(n)]
+        rows["extra"] = [{"estimate_error_pursuer": np.round(err[: length[i], i], 3).tolist(),
+                          "elapsed": el[: length[i], i].tolist()} for i in range(n)]
+    return pd.DataFrame(rows)
+
+
+def _seen_sigma(estimate: OpponentEstimate | None, obs: np.ndarray, width: float) -> np.ndarray:
+    """The sigma (m) a player saw in its internal state; NaN for a player without opponent model."""
+    if estimate is None:
+        return np.full(len(obs), np.nan)
+    return obs[:, FIELD["sigma"]].astype(float) * width

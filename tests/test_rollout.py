@@ -1,0 +1,63 @@
+"""Episodes played to records, and the named seed streams."""
+
+import numpy as np
+
+from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
+from peecctl.core.config import PEECConfig
+from peecctl.core.mediator import OpponentEstimate
+from peecctl.core.rollout import ScriptedPlayer, play_episodes
+from peecctl.core.seeding import EVALUATION, TRAINING, VALIDATION, episode_seeds
+
+
+def test_seed_streams_are_deterministic_extendable_and_disjoint():
+    a = episode_seeds(0, 1000, TRAINING)
+    np.testing.assert_array_equal(a, episode_seeds(0, 1000, TRAINING))
+    np.testing.assert_array_equal(a[600:], episode_seeds(0, 400, TRAINING, start=600))
+    assert len(set(a)) == 1000 and a.min() >= 0
+    others = set(episode_seeds(0, 1000, VALIDATION)) | set(episode_seeds(0, 1000, EVALUATION))
+    assert not set(a) & others
+    assert not set(a) & set(episode_seeds(1, 1000, TRAINING))
+
+
+def test_records_of_scripted_episodes():
+    config = PEECConfig()
+    seeds = episode_seeds(3, 40, EVALUATION)
+    records = play_episodes(config, seeds, ScriptedPlayer(ScriptedPursuer(25)), ScriptedPlayer(ScriptedEvader()),
+                            series=True)
+    assert list(records["seed"]) == list(seeds)
+    for _, r in records.iterrows():
+        assert r["queries"] == len(r["query_steps"]) == len(r["query_distances"])
+        assert all(t % 25 == 0 and 0 < t < r["length"] for t in r["query_steps"])
+        if r["outcome"] == "shot":
+            assert r["query_steps"][-1] == r["length"] - 1  # the last query ended the episode
+        assert len(r["sigma_pursuer"]) == r["length"] and np.isnan(r["sigma_pursuer"]).all()
+        assert 0 <= r["steering_cost_pursuer"] <= 1
+    timeouts = records[records["outcome"] == "timeout"]
+    np.testing.assert_allclose(timeouts["length"], 1000)
+
+
+class FixedEstimator(ScriptedPlayer):
+    """A pursuer whose 'opponent model' says the evader is at the map centre with sigma 40 m."""
+
+    def __init__(self):
+        super().__init__(ScriptedPursuer(10))
+        self.inputs = []
+
+    def estimate(self, inputs):
+        self.inputs.append(inputs)
+        n = len(inputs["elapsed"])
+        return OpponentEstimate(position=np.full((n, 2), 500.0), sigma=np.full(n, 40.0))
+
+
+def test_the_opponent_model_predicts_before_seeing_the_answer_and_its_sigma_is_recorded():
+    pursuer = FixedEstimator()
+    records = play_episodes(PEECConfig(), [1, 2], pursuer, ScriptedPlayer(ScriptedEvader()), series=True)
+    # At a query step the model's input still holds the old observation: t - t0 = 10 steps.
+    first_query = [inp["elapsed"] for inp in pursuer.inputs][9]
+    assert np.all(first_query == 10.0)
+    sigma = records.loc[0, "sigma_pursuer"]
+    # the pursuer saw sigma 40 except just after a survived query (t = t0), where it saw 0
+    steps_after_query = np.array(records.loc[0, "query_steps"]) + 1
+    seen_zero = np.flatnonzero(sigma == 0) + 1  # sigma[i] is the state of step i + 1
+    assert set(seen_zero) <= set(steps_after_query)
+    assert np.all(sigma[sigma != 0] == np.float32(40.0))
