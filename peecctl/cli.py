@@ -9,7 +9,8 @@ import typer
 from typer.core import TyperGroup
 
 from peecctl import __version__
-from peecctl.commands import config_cmd, simulate
+from peecctl.commands import config_cmd, runs, simulate
+from peecctl.commands import db as db_cmd
 from peecctl.commands._common import AppState
 from peecctl.core.errors import PeecError
 
@@ -28,7 +29,6 @@ class PeecGroup(TyperGroup):
 app = typer.Typer(
     cls=PeecGroup,
     name="peecctl",
-    help="Pursuit-evasion games with communication under threat: simulate, train, evaluate, report.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -47,12 +47,24 @@ def root(
     version: Annotated[
         bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
     ] = False,
+    db: Annotated[
+        str,
+        typer.Option("--db", envvar="PEECCTL_DB", metavar="PATH_OR_URL",
+                     help="The experiment store: a SQLite path or a SQLAlchemy URL (postgresql://...)."),
+    ] = "runs.db",
+    artifacts: Annotated[
+        str | None,
+        typer.Option("--artifacts", envvar="PEECCTL_ARTIFACTS", metavar="DIR",
+                     help="Folder of checkpoints (default: artifacts/ beside the database)."),
+    ] = None,
 ) -> None:
     """peecctl: the SHADOW paper's PEEC game and experiments, one command each."""
-    ctx.obj = AppState()
+    ctx.obj = AppState(db=db, artifacts=artifacts)
 
 
 app.add_typer(config_cmd.app, name="config")
+app.add_typer(runs.app, name="runs")
+app.add_typer(db_cmd.app, name="db")
 app.command("simulate")(simulate.simulate)
 
 

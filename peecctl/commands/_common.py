@@ -19,6 +19,9 @@ from peecctl.core.config import PEECConfig, load_config
 class AppState:
     """Options of the root command, handed to every sub-command through ``ctx.obj``."""
 
+    db: str | None = None  # --db / $PEECCTL_DB of the root command (None: the default)
+    artifacts: str | None = None  # --artifacts / $PEECCTL_ARTIFACTS of the root command
+
 
 ConfigFile = Annotated[
     Path | None, typer.Option("--config", help="TOML file with config values (see `peecctl config show`).")
@@ -28,6 +31,24 @@ SetOverrides = Annotated[
     typer.Option("--set", help="Override one config value, e.g. --set game.capture_radius=30 (repeatable)."),
 ]
 JsonFlag = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
+DbOption = Annotated[
+    str | None,
+    typer.Option("--db", metavar="PATH_OR_URL",
+                 help="The experiment store: a SQLite path or a SQLAlchemy URL (default: $PEECCTL_DB, then runs.db)."),
+]
+ArtifactsOption = Annotated[
+    Path | None,
+    typer.Option("--artifacts", metavar="DIR",
+                 help="Folder of checkpoints (default: $PEECCTL_ARTIFACTS, then artifacts/ beside the database)."),
+]
+
+
+def open_store(ctx: typer.Context, db: str | None = None, artifacts: Path | None = None, *, check: bool = True):
+    """The Store a command works on: its own --db/--artifacts, else the root's, else the defaults."""
+    from peecctl.core.store import Store  # keeps SQLAlchemy out of commands that need no store
+
+    state = ctx.obj if isinstance(ctx.obj, AppState) else AppState()
+    return Store(db or state.db, artifacts=artifacts or state.artifacts, check=check)
 
 
 def resolve_config(config_file: Path | None, overrides: list[str] | None) -> PEECConfig:

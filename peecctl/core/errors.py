@@ -21,3 +21,27 @@ class UsageError(PeecError):
 
 class ConfigError(UsageError):
     """A configuration file or ``--set`` override is invalid (unknown key, bad value)."""
+
+
+class RunNotFound(UsageError):
+    """No run in the store matches the id, id prefix or name the user gave."""
+
+
+class AmbiguousRun(UsageError):
+    """A run reference (id prefix or name) matches more than one run."""
+
+
+class StoreError(PeecError):
+    """The experiment store (runs.db) cannot do what was asked, e.g. stays locked too long."""
+
+
+class StoreUnavailable(StoreError, UsageError):
+    """The database path or URL cannot be opened or created (exit code 2)."""
+
+
+class SchemaVersionError(StoreError, UsageError):
+    """runs.db was written by an older or newer peecctl; the message names the fix (exit code 2)."""
+
+
+class CheckpointError(PeecError):
+    """A checkpoint is missing, unreadable, or its sha256 differs from the one runs.db recorded."""

@@ -1,0 +1,1 @@
+"""Alembic migrations of runs.db (run through :func:`peecctl.core.store.upgrade`)."""

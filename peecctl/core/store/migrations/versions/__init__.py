@@ -1,0 +1,1 @@
+"""One module per schema revision of runs.db, oldest first."""
