@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -13,6 +14,9 @@ from rich.console import Console
 from rich.table import Table
 
 from peecctl.core.config import PEECConfig, load_config
+
+#: Width of tables written to a pipe or file (a terminal uses its own width).
+WIDE_OUTPUT = 200
 
 
 @dataclass
@@ -90,4 +94,4 @@ def render(rows: list[dict], *, as_json: bool, title: str | None = None, columns
         table.add_column(column)
     for row in rows:
         table.add_row(*(_cell(row.get(c)) for c in columns))
-    Console().print(table)
+    Console(width=None if sys.stdout.isatty() else WIDE_OUTPUT).print(table)
