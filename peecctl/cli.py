@@ -11,6 +11,7 @@ from typer.core import TyperGroup
 from peecctl import __version__
 from peecctl.commands import config_cmd, runs, simulate
 from peecctl.commands import db as db_cmd
+from peecctl.commands import report as report_cmd
 from peecctl.commands._common import AppState
 from peecctl.core.errors import PeecError
 
@@ -29,6 +30,7 @@ class PeecGroup(TyperGroup):
 app = typer.Typer(
     cls=PeecGroup,
     name="peecctl",
+    help="Pursuit-evasion games with communication under threat: simulate, train, evaluate, report.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -66,6 +68,7 @@ app.add_typer(config_cmd.app, name="config")
 app.add_typer(runs.app, name="runs")
 app.add_typer(db_cmd.app, name="db")
 app.command("simulate")(simulate.simulate)
+app.command("report")(report_cmd.report)
 
 
 def main() -> None:
