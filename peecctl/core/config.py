@@ -79,26 +79,47 @@ class RewardConfig:
 
 @dataclass
 class TD3Config:
-    """TD3 navigation learner (paper Table, SPEC section 4)."""
+    """TD3 navigation learner (paper Table, SPEC section 4); the rest chosen in docs/learners.md."""
 
     tau: float = _field(0.005, "soft target update rate", gt=0, le=1)
     policy_noise: float = _field(0.2, "target policy smoothing noise std", ge=0)
     noise_clip: float = _field(0.5, "target policy smoothing noise clip", ge=0)
     policy_delay: int = _field(5, "critic updates per actor and target update", ge=1)
     exploration_noise: float = _field(0.1, "Gaussian action noise std while acting", ge=0)
+    sequence_length: int = _field(
+        32, "trained steps per replayed sequence (each sequence lies inside one episode)", ge=1
+    )
+    burn_in: int = _field(
+        16,
+        "steps of history replayed before the trained steps only to build the LSTM state from zeros "
+        "(fewer at an episode start, none with memory = none)",
+        ge=0,
+    )
+    warmup_steps: int = _field(
+        25_000, "transitions (all lanes together) acted with uniform random steering before the first update", ge=0
+    )
+    update_every: int = _field(
+        256, "transitions added to the replay (all lanes together) per TD3 update (critic step)", ge=1
+    )
 
 
 @dataclass
 class PPOConfig:
-    """PPO query-decision learner (pursuer only)."""
+    """PPO query-decision learner (pursuer only); the rest chosen in docs/learners.md."""
 
     clip: float = _field(0.2, "policy ratio clip epsilon", gt=0, lt=1)
     gae_lambda: float = _field(0.95, "lambda of generalised advantage estimation", ge=0, le=1)
+    rollout_steps: int = _field(128, "steps per lane collected between two PPO updates", ge=1)
+    epochs: int = _field(2, "passes over one rollout per update", ge=1)
+    minibatches: int = _field(4, "minibatches per pass; each is a set of whole episode sequences", ge=1)
+    entropy_coef: float = _field(0.01, "weight of the Bernoulli entropy bonus", ge=0)
+    value_coef: float = _field(0.5, "weight of the value loss", ge=0)
+    max_grad_norm: float = _field(0.5, "gradient norm clip, per network (policy, value)", gt=0)
 
 
 @dataclass
 class OpponentModelConfig:
-    """The opponent model: estimate of the opponent's current position and sigma."""
+    """The opponent model: estimate of the opponent's current position and sigma (SPEC section 4)."""
 
     enabled: bool = _field(True, "use the opponent model's estimate (off: last observed position, sigma 0)")
     supervision: str = _field(
@@ -106,18 +127,36 @@ class OpponentModelConfig:
         "train on the true position only when observed (the paper) or on every step (privileged)",
         choices=("observed", "privileged"),
     )
+    sequence_length: int = _field(64, "steps per lane collected between two opponent-model updates", ge=1)
+    epochs: int = _field(1, "passes over the collected steps per update", ge=1)
+    minibatches: int = _field(8, "minibatches per pass; each is a set of whole episode sequences", ge=1)
+    eps: float = _field(1.0, "epsilon of the loss ||s_e - s_e'|| / (2 sigma + eps) + 0.5 log(sigma + eps), in metres", gt=0)
+    max_grad_norm: float = _field(1.0, "gradient norm clip", gt=0)
 
 
 @dataclass
 class AgentConfig:
     """One player's learners. The evader has no query module, so it ignores ``ppo``."""
 
-    memory: str = _field("lstm", "recurrent memory: lstm, or none (a feed-forward layer of equal width)", choices=("lstm", "none"))
+    memory: str = _field(
+        "lstm",
+        "recurrent memory of every network of this player (TD3, PPO, opponent model): lstm, "
+        "or none (a feed-forward layer of equal width)",
+        choices=("lstm", "none"),
+    )
     hidden_dim: int = _field(256, "hidden width of every network", ge=1)
     lr: float = _field(3e-4, "learning rate of every optimiser", gt=0)
     gamma: float = _field(0.99, "discount factor", gt=0, le=1)
     batch_size: int = _field(32, "minibatch size (sequences)", ge=1)
     replay_size: int = _field(1_000_000, "replay buffer capacity (transitions)", ge=1)
+    reward_scale: float = _field(
+        0.01, "rewards are multiplied by this inside the learners (capture 1000 -> a target of 10)", gt=0
+    )
+    amp: str = _field(
+        "bf16",
+        "autocast precision of the gradient updates: bf16 (AMX on CPU, tensor cores on CUDA) or off (fp32); acting is always fp32",
+        choices=("bf16", "off"),
+    )
     td3: TD3Config = _section(TD3Config, "TD3 navigation")
     ppo: PPOConfig = _section(PPOConfig, "PPO query decision (pursuer only)")
     opponent_model: OpponentModelConfig = _section(OpponentModelConfig, "opponent model")
@@ -139,6 +178,9 @@ class TrainingConfig:
     seed: int = _field(0, "seed of the training episodes and of every learner", ge=0)
     validate_every: int = _field(250, "validation every this many training episodes", ge=1)
     validation_episodes: int = _field(50, "episodes of one validation (fixed seeds, deterministic policies)", ge=1)
+    parallel_episodes: int = _field(64, "training episodes played at once (lanes of the batched game)", ge=1)
+    max_loss: float = _field(1e6, "a loss above this (or NaN) stops the run as FAILED, naming the network", gt=0)
+    torch_threads: int = _field(0, "torch CPU threads (0: one per core)", ge=0)
 
 
 @dataclass
@@ -287,9 +329,11 @@ def from_dict(data: dict, base: PEECConfig | None = None) -> PEECConfig:
     return _build(PEECConfig, data, "", base)
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> PEECConfig:
-    """The defaults, then the TOML file at ``path``, then each ``section.key=value`` override."""
-    config = PEECConfig()
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
+                base: PEECConfig | None = None) -> PEECConfig:
+    """``base`` (default: SPEC's defaults), then the TOML file at ``path``, then each
+    ``section.key=value`` override."""
+    config = base if base is not None else PEECConfig()
     if path is not None:
         path = Path(path)
         try:

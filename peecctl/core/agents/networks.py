@@ -1,0 +1,195 @@
+"""The networks of SHADOW's learners: a memory core (LSTM, or feed-forward for the ablation) and heads.
+
+Everything is time-major and batch-second, like ``torch.nn.LSTM``:
+
+| tensor | shape | meaning |
+|---|---|---|
+| ``x`` | (T, B, in_dim) | one input per step and lane (episode slot) |
+| ``episode_starts`` | (T, B) bool | lane b begins a new episode at step t: its memory is zeroed before step t |
+| ``hidden`` | ``(h, c)``, each (1, B, hidden_dim) | the LSTM state carried between calls |
+| ``out`` | (T, B, hidden_dim) | the memory's output at every step |
+
+``memory = "none"`` (SPEC section 4's ablation) keeps every layer and width and replaces the
+LSTM by ``Linear(in_dim, hidden_dim)`` + tanh (the LSTM's output is tanh-bounded too); its
+hidden state is a pair of zero-width tensors (1, B, 0), so every caller carries, resets and
+checkpoints it exactly as an LSTM state.
+
+Public API:
+
+- :class:`MemoryCore` ``(in_dim, hidden_dim, memory)``: ``forward(x, hidden=None,
+  episode_starts=None) -> (out, hidden)``, ``initial_state(batch, device) -> hidden``.
+- :func:`reset_lanes` ``(hidden, mask (B,) bool) -> hidden``: zero the lanes that start anew.
+- :func:`select_lanes` ``(hidden, index) -> hidden``: the state of some lanes.
+- :class:`SequenceNet` ``(in_dim, hidden_dim, out_dim, memory)``: memory -> Linear+ReLU ->
+  Linear; the TD3 actor, the PPO policy and value, and the opponent model.
+- :class:`QNet` ``(obs_dim, action_dim, hidden_dim, memory)``: a TD3 critic whose memory reads
+  the observations only and whose head reads (memory output, action).
+- :func:`autocast`, :func:`adam`, :func:`learner_seeds`, :func:`build_seeded`: the learners'
+  shared plumbing (update precision, optimiser, seeds).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+Hidden = tuple[torch.Tensor, torch.Tensor]
+
+MEMORIES = ("lstm", "none")
+
+
+def reset_lanes(hidden: Hidden, mask: torch.Tensor) -> Hidden:
+    """``hidden`` with the lanes where ``mask`` (B,) is True set to zero (a new episode starts there)."""
+    keep = (~mask.to(device=hidden[0].device, dtype=torch.bool)).to(hidden[0].dtype).view(1, -1, 1)
+    return hidden[0] * keep, hidden[1] * keep
+
+
+def select_lanes(hidden: Hidden, index) -> Hidden:
+    """The state of the lanes ``index`` (an index or bool mask over B)."""
+    return hidden[0][:, index], hidden[1][:, index]
+
+
+class MemoryCore(nn.Module):
+    """The Memory Unit of every SHADOW module (paper Fig. 1): an LSTM, or one feed-forward layer.
+
+    Parameters: ``in_dim`` input features per step; ``hidden_dim`` width of the memory (and of
+    its output); ``memory`` "lstm" or "none" (the ablation: ``Linear(in_dim, hidden_dim)`` +
+    tanh, no state).
+
+    ``forward`` zeroes the state of lane b before step t wherever ``episode_starts[t, b]``;
+    between such steps the sequence runs through one fused ``nn.LSTM`` call per segment
+    (a single call when no episode starts inside the sequence, the fast path the learners'
+    updates use by replaying sequences that lie inside one episode).
+    """
+
+    def __init__(self, in_dim: int, hidden_dim: int, memory: str = "lstm"):
+        super().__init__()
+        if memory not in MEMORIES:
+            raise ValueError(f"memory must be one of {MEMORIES}, not {memory!r}")
+        self.in_dim, self.hidden_dim, self.memory = in_dim, hidden_dim, memory
+        if memory == "lstm":
+            self.lstm = nn.LSTM(in_dim, hidden_dim)
+        else:
+            self.feedforward = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.Tanh())
+
+    @property
+    def state_width(self) -> int:
+        """Width of h and c: hidden_dim for the LSTM, 0 for the feed-forward ablation."""
+        return self.hidden_dim if self.memory == "lstm" else 0
+
+    def initial_state(self, batch: int, device: torch.device | str | None = None) -> Hidden:
+        """The zero state of ``batch`` lanes: ``(h, c)``, each (1, batch, state_width), float32."""
+        if device is None:
+            device = next(self.parameters()).device
+        shape = (1, batch, self.state_width)
+        return torch.zeros(shape, device=device), torch.zeros(shape, device=device)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        hidden: Hidden | None = None,
+        episode_starts: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, Hidden]:
+        """``x`` (T, B, in_dim), ``hidden`` (h, c) or None (zeros), ``episode_starts`` (T, B) bool or None.
+
+        Returns ``out`` (T, B, hidden_dim) and the state after the last step.
+        """
+        steps, batch = x.shape[0], x.shape[1]
+        if hidden is None:
+            hidden = self.initial_state(batch, x.device)
+        if self.memory == "none":
+            return self.feedforward(x), hidden
+        if episode_starts is None:
+            out, (h, c) = self.lstm(x, hidden)
+            return out, (h, c)
+        episode_starts = episode_starts.to(device=x.device, dtype=torch.bool)
+        # Split the sequence at every step where some lane starts an episode; reset those lanes
+        # there, and run each segment through the fused LSTM.
+        start_steps = torch.nonzero(episode_starts.any(dim=1)).flatten().tolist()
+        bounds = sorted({0, steps, *start_steps})
+        outs = []
+        for begin, end in zip(bounds[:-1], bounds[1:], strict=True):
+            hidden = reset_lanes(hidden, episode_starts[begin])  # hidden-state reset at episode starts
+            out, hidden = self.lstm(x[begin:end], hidden)
+            outs.append(out)
+        return torch.cat(outs), hidden
+
+
+class SequenceNet(nn.Module):
+    """Memory core, then ``Linear(hidden, hidden)`` + ReLU, then ``Linear(hidden, out_dim)``.
+
+    ``forward(x (T, B, in_dim), hidden, episode_starts) -> (out (T, B, out_dim), hidden)``;
+    raw outputs (the learner applies tanh, softplus, or reads logits).
+    """
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, memory: str = "lstm"):
+        super().__init__()
+        self.memory = MemoryCore(in_dim, hidden_dim, memory)
+        self.head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim))
+
+    def initial_state(self, batch: int, device=None) -> Hidden:
+        return self.memory.initial_state(batch, device)
+
+    def forward(self, x, hidden=None, episode_starts=None):
+        features, hidden = self.memory(x, hidden, episode_starts)
+        return self.head(features), hidden
+
+
+class QNet(nn.Module):
+    """A TD3 critic Q(history, a): memory over the observations, head over (memory output, action).
+
+    The action enters after the memory, so the memory of a history does not depend on the
+    action taken last; the TD3 target can then evaluate Q(next history, a') for every step
+    of a sequence from one pass of the memory over the next observations.
+
+    ``features(obs (T, B, obs_dim), hidden, episode_starts) -> (f (T, B, hidden), hidden)``;
+    ``q(f, action (T, B, action_dim)) -> (T, B)``.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden_dim: int, memory: str = "lstm"):
+        super().__init__()
+        self.memory = MemoryCore(obs_dim, hidden_dim, memory)
+        self.head = nn.Sequential(
+            nn.Linear(hidden_dim + action_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1)
+        )
+
+    def initial_state(self, batch: int, device=None) -> Hidden:
+        return self.memory.initial_state(batch, device)
+
+    def features(self, obs, hidden=None, episode_starts=None):
+        return self.memory(obs, hidden, episode_starts)
+
+    def q(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.head(torch.cat([features, action.to(features.dtype)], dim=-1)).squeeze(-1)
+
+    def forward(self, obs, action, hidden=None, episode_starts=None):
+        features, hidden = self.features(obs, hidden, episode_starts)
+        return self.q(features, action), hidden
+
+
+def autocast(device: torch.device, amp: str):
+    """The autocast context of an update: bf16 when ``amp == "bf16"``, else a no-op (fp32)."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp == "bf16")
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam, fused where this torch supports it (one kernel for all tensors: 2.77 -> 0.59 ms per
+    LSTM(18, 256) step on this CPU, same numbers to 3e-8)."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # torch < 2.4 on CPU
+        return torch.optim.Adam(params, lr=lr)
+
+
+def learner_seeds(seed: int, count: int) -> list[int]:
+    """``count`` independent 63-bit seeds derived from one learner seed (init, noise, sampling, ...)."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(count, dtype=np.uint64) >> np.uint64(1)]
+
+
+def build_seeded(seed: int, factory):
+    """``factory()`` with torch's global generator seeded by ``seed`` and restored afterwards."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return factory()
