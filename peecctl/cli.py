@@ -9,9 +9,10 @@ import typer
 from typer.core import TyperGroup
 
 from peecctl import __version__
-from peecctl.commands import config_cmd, runs, simulate
+from peecctl.commands import config_cmd, eval_cmd, runs, simulate
 from peecctl.commands import db as db_cmd
 from peecctl.commands import report as report_cmd
+from peecctl.commands import train as train_cmd
 from peecctl.commands._common import AppState
 from peecctl.core.errors import PeecError
 
@@ -69,6 +70,8 @@ app.add_typer(runs.app, name="runs")
 app.add_typer(db_cmd.app, name="db")
 app.command("simulate")(simulate.simulate)
 app.command("report")(report_cmd.report)
+app.command("train")(train_cmd.train)
+app.command("eval")(eval_cmd.evaluate_run)
 
 
 def main() -> None:

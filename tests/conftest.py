@@ -20,3 +20,38 @@ def cli():
         return runner.invoke(app, [str(a) for a in args], **kwargs)
 
     return invoke
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tests run torch on one thread: deterministic, and no spinning against a busy machine."""
+    try:
+        import torch
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+#: A tiny but complete training config: real updates of every learner within seconds.
+TINY_TRAINING = [
+    "training.parallel_episodes=8", "training.validate_every=8", "training.validation_episodes=4",
+    "training.torch_threads=1", "game.horizon=150",
+    *[f"agents.{p}.{k}" for p in ("pursuer", "evader") for k in (
+        "hidden_dim=16", "td3.warmup_steps=300", "td3.update_every=16", "td3.sequence_length=8", "td3.burn_in=4",
+        "opponent_model.sequence_length=32")],
+    "agents.pursuer.ppo.rollout_steps=32",
+]
+
+
+@pytest.fixture
+def tiny_config():
+    from peecctl.core.config import load_config
+
+    def make(*extra: str, episodes: int = 16):
+        return load_config(None, [*TINY_TRAINING, f"training.episodes={episodes}", *extra])
+
+    return make

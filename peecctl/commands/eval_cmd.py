@@ -1,0 +1,66 @@
+"""``peecctl eval RUN``: a run's policies on the held-out episodes, one stored record per episode."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+import typer
+
+from peecctl.commands._common import JsonFlag, SetOverrides, open_store, print_json, render
+from peecctl.core.config import from_dict
+from peecctl.core.errors import UsageError
+
+
+def evaluate_run(
+    ctx: typer.Context,
+    run: Annotated[str, typer.Argument(help="The run: its id, a unique prefix, or its name.")],
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Held-out episodes (default: evaluation.episodes, 500).")] = None,
+    eval_seed: Annotated[int | None, typer.Option("--eval-seed", help="The evaluation seed (default: evaluation.seed).")] = None,
+    set_: SetOverrides = None,
+    checkpoint: Annotated[str, typer.Option("--checkpoint", help="latest, best (highest validation P_win) or a number of training episodes.")] = "latest",
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "cpu",
+    db: Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Play RUN's policies deterministically on the held-out set and store one record per episode.
+
+    Overrides (--set game.shooting_radius=50) pin a game or reward parameter for every episode;
+    the evaluation set id names the seeds and overrides, and evaluating again replaces its rows.
+    """
+    from peecctl.commands.train import resolve_device, set_threads
+    from peecctl.core.evaluation import choose_checkpoint, evaluate
+    from peecctl.core.metrics import compute_metrics
+    from peecctl.core.serialization import unpack
+    from peecctl.core.store.checkpoints import load_checkpoint
+
+    if episodes is not None and episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    if eval_seed is not None and eval_seed < 0:
+        raise UsageError("--eval-seed must be >= 0")
+    device = resolve_device(device)
+    store = open_store(ctx, db)
+    run_id = store.resolve_run(run)
+    info = store.run(run_id)
+    config = from_dict(info["config"])
+    set_threads(config)
+    checkpoints = store.artifacts(run_id, kind="checkpoint")
+    step = choose_checkpoint(checkpoints, store.metrics(run_id, key="validation/P_win"), checkpoint)
+    state = unpack(load_checkpoint(store, run_id, step=step))
+    tic = time.perf_counter()
+    eval_set, records = evaluate(config, state, episodes=episodes, eval_seed=eval_seed, overrides=set_ or (),
+                                 device=device)
+    seconds = time.perf_counter() - tic
+    if checkpoint != "latest":
+        eval_set = f"{eval_set}+checkpoint={step}"
+    store.add_episodes(run_id, eval_set, records)
+    metrics = compute_metrics(records, width=config.game.width)
+    summary = {"run": run_id, "eval_set": eval_set, "checkpoint": step, "episodes": len(records),
+               "seconds": round(seconds, 3),
+               **{name: metrics[name].as_dict() for name in ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "T_len")}}
+    if as_json:
+        print_json(summary)
+        return
+    rows = [{"metric": name, "value": metrics[name].display(), "n": metrics[name].n}
+            for name in ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "D_comm", "BIAC", "T_len", "S_P", "S_E")]
+    render(rows, as_json=False, title=f"run {run_id} on {eval_set} (checkpoint at {step} episodes, {seconds:.1f} s)")

@@ -1,0 +1,154 @@
+"""``peecctl train METHOD``: co-train a pursuer and its SHADOW evader into the experiment store."""
+
+from __future__ import annotations
+
+import os
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from peecctl.commands._common import (
+    ConfigFile,
+    JsonFlag,
+    SetOverrides,
+    open_store,
+    print_json,
+    render,
+)
+from peecctl.core.config import PEECConfig, from_dict, load_config
+from peecctl.core.errors import UsageError
+
+METHODS = ("shadow",)
+PROFILES = ("quick",)
+STOPPABLE = ("KILLED", "FAILED")
+
+
+def profile_file(name: str) -> Path:
+    """The TOML preset shipped with peecctl under ``peecctl/profiles/NAME.toml``."""
+    if name not in PROFILES:
+        raise UsageError(f"unknown --profile {name!r}; choose one of: {', '.join(PROFILES)}")
+    return Path(str(resources.files("peecctl") / "profiles" / f"{name}.toml"))
+
+
+def resolve_device(device: str) -> str:
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA GPU is visible to torch here; use --device cpu or auto")
+    if device not in ("cpu", "cuda"):
+        raise UsageError(f"--device {device!r}: choose cpu, cuda or auto")
+    return device
+
+
+def training_config(profile: str | None, config_file: Path | None, overrides: list[str] | None,
+                    episodes: int | None, seed: int | None) -> PEECConfig:
+    """SPEC's defaults, then the profile, then --config, then each --set, then --episodes and --seed."""
+    base = load_config(profile_file(profile)) if profile else None
+    cfg = load_config(config_file, overrides or [], base=base)
+    training = {k: v for k, v in (("episodes", episodes), ("seed", seed)) if v is not None}
+    return from_dict({"training": training}, cfg) if training else cfg
+
+
+def set_threads(cfg: PEECConfig) -> None:
+    import torch
+
+    torch.set_num_threads(cfg.training.torch_threads or os.cpu_count() or 1)
+
+
+def train(
+    ctx: typer.Context,
+    method: Annotated[str, typer.Argument(help="What to train: " + ", ".join(METHODS) + ".")] = "shadow",
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Training episodes (default: training.episodes, 20000).")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the run (default: training.seed).")] = None,
+    config: ConfigFile = None,
+    set_: SetOverrides = None,
+    profile: Annotated[str | None, typer.Option("--profile", help="A shipped preset: quick (a few minutes, already learns).")] = None,
+    name: Annotated[str | None, typer.Option("--name", help="Name of the run (default: METHOD-seedS-ID).")] = None,
+    experiment: Annotated[str, typer.Option("--experiment", help="Experiment the run belongs to.")] = "default",
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "cpu",
+    resume: Annotated[str | None, typer.Option("--resume", metavar="RUN", help="Continue a KILLED or FAILED run from its last checkpoint.")] = None,
+    db: Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Co-train METHOD's pursuer and a SHADOW evader; the run, its curve and checkpoints go to the store."""
+    from peecctl.core.serialization import unpack
+    from peecctl.core.training import CoTraining
+
+    if method not in METHODS:
+        raise UsageError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")
+    if episodes is not None and episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    if seed is not None and seed < 0:
+        raise UsageError("--seed must be >= 0")
+    device = resolve_device(device)
+    store = open_store(ctx, db)
+    err = Console(stderr=True)
+
+    if resume is not None:
+        if any(v is not None for v in (episodes, seed, config, set_, profile, name)):
+            raise UsageError("--resume continues a run with its own config: drop --episodes/--seed/--config/--set/--profile/--name")
+        run_id = store.resolve_run(resume)
+        info = store.run(run_id)
+        if info["status"] not in STOPPABLE:
+            raise UsageError(f"run {run_id} is {info['status']}: only a KILLED or FAILED run can be resumed")
+        cfg = from_dict(info["config"])
+        set_threads(cfg)
+        trainer = CoTraining(cfg, device)
+        state = store.load_resume_state(run_id)
+        trainer.load_state_dict(unpack(state))
+        store.delete_metrics_after(run_id, episode=trainer.episodes_done)
+        recorder = store.resume_run(run_id, device=device)
+    else:
+        cfg = training_config(profile, config, set_, episodes, seed)
+        set_threads(cfg)
+        trainer = CoTraining(cfg, device)
+        recorder = store.start_run(method, config=cfg, experiment=experiment, name=name, device=device)
+
+    run_info = store.run(recorder.id)
+    header = f"run {recorder.id} ({run_info['name']}): {method}, {cfg.training.episodes} episodes, seed {cfg.training.seed}, {device}"
+    if as_json:
+        err.print(header)
+    else:
+        typer.echo(header)
+
+    start = time.perf_counter()
+    start_episodes = trainer.episodes_done
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("{task.fields[rate]} ep/s  {task.fields[last]}"))
+    with recorder as run, Progress(*columns, console=err, transient=False) as bar:
+        task = bar.add_task(method, total=cfg.training.episodes, completed=trainer.episodes_done, rate="-", last="")
+
+        def progress(tr: CoTraining, last: dict | None) -> None:
+            elapsed = time.perf_counter() - start
+            rate = (tr.episodes_done - start_episodes) / elapsed if elapsed > 0 else 0.0
+            text = "" if last is None else (
+                f"val P_win {last['validation/P_win']:.2f} P_shot {last['validation/P_shot']:.2f} "
+                f"P_timeout {last['validation/P_timeout']:.2f}")
+            bar.update(task, completed=tr.episodes_done, rate=f"{rate:.1f}", **({"last": text} if text else {}))
+
+        last = trainer.run(run, progress)
+        if run.should_stop:
+            trainer.save(run)  # the current step, so --resume continues from exactly here
+    final = store.run(recorder.id)
+    wall = time.perf_counter() - start
+    summary = {
+        "run": recorder.id, "name": final["name"], "method": method, "status": final["status"],
+        "episodes": trainer.episodes_done, "wall_s": round(wall, 2),
+        "episodes_per_s": round((trainer.episodes_done - start_episodes) / wall, 3) if wall > 0 else None,
+        **({k.removeprefix("validation/"): v for k, v in (last or {}).items() if k.startswith("validation/")}),
+    }
+    if as_json:
+        print_json(summary)
+    else:
+        render([summary], as_json=False, title="training summary",
+               columns=[c for c in ("run", "status", "episodes", "wall_s", "episodes_per_s", "P_win", "P_shot",
+                                    "P_timeout", "C_ratio") if c in summary])
+    if final["status"] == "KILLED":
+        raise typer.Exit(130)

@@ -1,0 +1,115 @@
+"""What every learned player shares: the opponent model, acting memory, and the training hooks.
+
+A player is a :class:`peecctl.core.rollout.Player` (``begin``, ``reset_lanes``,
+``estimate``, ``act``) that also learns: the co-training loop hands it every step's
+experience (:meth:`LearningPlayer.observe`) and the opponent's true position for its opponent
+model (:meth:`LearningPlayer.record_opponent`), then lets it run whatever updates are due
+(:meth:`LearningPlayer.learn`). SHADOW and the learned baselines are subclasses that say how
+they act, store experience and update.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+
+import numpy as np
+
+from peecctl.core.agents.opponent_model import OpponentModel
+from peecctl.core.config import AgentConfig, PEECConfig
+from peecctl.core.mediator import OpponentEstimate
+
+PLAYERS = ("pursuer", "evader")
+
+
+class LearningPlayer:
+    """Base of the learned players. Subclasses set :attr:`modules` and implement ``act``,
+    ``observe`` and ``learn``.
+
+    Parameters: ``role`` "pursuer" or "evader"; ``config`` the whole config (the player's
+    section is ``agents.<role>``); ``device``; ``opponent_model_seed``; ``lanes`` parallel
+    training episodes.
+    """
+
+    def __init__(self, role: str, config: PEECConfig, device, opponent_model_seed: int, lanes: int):
+        if role not in PLAYERS:
+            raise ValueError(f"role must be one of {PLAYERS}, not {role!r}")
+        self.role = role
+        self.config = config
+        self.agent: AgentConfig = getattr(config.agents, role)
+        self.opponent_model = None
+        if self.agent.opponent_model.enabled:
+            self.opponent_model = OpponentModel(self.agent, config.game, device, seed=opponent_model_seed, lanes=lanes)
+        self.explore = False  # training sets True: exploration noise, sampled actions, warm-up
+        self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
+        self.transitions = 0  # valid transitions observed so far (all lanes)
+
+    @property
+    def modules(self) -> dict:
+        """The learners with acting memory and state, by name (subclasses add theirs)."""
+        return {} if self.opponent_model is None else {"opponent_model": self.opponent_model}
+
+    # -- the rollout's Player protocol ----------------------------------------------------------
+
+    def begin(self, lanes: int) -> None:
+        self.reset_lanes(np.ones(lanes, dtype=bool))
+
+    def reset_lanes(self, mask) -> None:
+        mask = np.asarray(mask, dtype=bool)
+        for module in self.modules.values():
+            module.reset_hidden(mask)
+        self.starts = mask.copy() if len(self.starts) != len(mask) else self.starts | mask
+
+    def estimate(self, inputs: dict) -> OpponentEstimate | None:
+        if self.opponent_model is None:
+            return None
+        estimate = self.opponent_model.estimate(inputs, episode_starts=self.starts)
+        self.starts = np.zeros_like(self.starts)
+        return estimate
+
+    def act(self, obs: np.ndarray, deterministic: bool):
+        raise NotImplementedError
+
+    # -- training hooks ---------------------------------------------------------------------------
+
+    def record_opponent(self, true_position: np.ndarray, observed: np.ndarray, valid: np.ndarray) -> None:
+        """The opponent's true position (B, 2) after the step: supervision where ``observed``."""
+        if self.opponent_model is not None:
+            self.opponent_model.record(true_position, observed, valid=valid)
+
+    def observe(self, obs, steer, query, reward, next_obs, terminated, truncated, episode_starts, valid) -> None:
+        """Store one step of experience of every lane (arrays (B, ...))."""
+        self.transitions += int(np.asarray(valid).sum())
+
+    def learn(self, obs: np.ndarray) -> list[tuple[str, dict]]:
+        """Run the updates that are due; ``obs`` the internal states the next step acts on.
+        Returns ``(module name, losses)`` for each update made."""
+        model = self.opponent_model
+        return [("opponent_model", model.update())] if model is not None and model.ready else []
+
+    # -- evaluation on a memory of its own ----------------------------------------------------
+
+    @contextmanager
+    def separate_memory(self):
+        """Inside the block the player acts deterministically on fresh memory (call ``begin``);
+        afterwards the training memory, and anything pending, is as before."""
+        saved = {name: m.acting_state() for name, m in self.modules.items()}
+        saved_starts, saved_explore = self.starts.copy(), self.explore
+        self.explore = False
+        try:
+            yield self
+        finally:
+            for name, module in self.modules.items():
+                module.restore_acting_state(saved[name])
+            self.starts, self.explore = saved_starts, saved_explore
+
+    # -- checkpoints ------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        return {**{name: m.state_dict() for name, m in self.modules.items()},
+                "starts": self.starts.copy(), "transitions": self.transitions}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, module in self.modules.items():
+            module.load_state_dict(state[name])
+        self.starts = np.asarray(state["starts"], dtype=bool).copy()
+        self.transitions = int(state["transitions"])

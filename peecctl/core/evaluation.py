@@ -1,0 +1,128 @@
+"""Held-out evaluation: a run's policies on the same N episodes for every model, one record each (SPEC 6).
+
+The evaluation set is N episode seeds from the "evaluation" stream of one fixed evaluation
+seed (``evaluation.seed``), a stream training and validation never draw from, all played in
+one batch with deterministic policies. Overrides of ``game.*`` / ``rewards.*`` (e.g.
+``game.shooting_radius=50``) pin a parameter for every episode; because each episode's
+draws are counter-based, the other draws (start states, rho) stay the same. The set's id says
+which seeds and overrides produced it, so re-running the same evaluation replaces its rows.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import numpy as np
+import pandas as pd
+import torch
+
+from peecctl.core.agents.shadow import ShadowPlayer
+from peecctl.core.config import PEECConfig, flatten, from_dict, parse_override
+from peecctl.core.errors import UsageError
+from peecctl.core.rollout import play_episodes
+from peecctl.core.seeding import EVALUATION, episode_seeds
+
+#: Sections an evaluation may override: the game and the rewards, never the learners.
+EVALUATION_SECTIONS = ("game", "rewards")
+
+
+def evaluation_config(run_config: PEECConfig, overrides: list[str] | tuple[str, ...] = ()) -> PEECConfig:
+    """The run's config with the evaluation's ``game.*`` / ``rewards.*`` overrides applied."""
+    config = run_config
+    for text in overrides:
+        tree = parse_override(text)
+        if set(tree) - set(EVALUATION_SECTIONS):
+            raise UsageError(f"--set {text!r}: an evaluation may only change {', '.join(s + '.*' for s in EVALUATION_SECTIONS)}")
+        config = from_dict(tree, config)
+    return config
+
+
+def evaluation_set_id(episodes: int, eval_seed: int, run_config: PEECConfig, config: PEECConfig) -> str:
+    """``heldout-n500-s20240601`` plus the settings that differ from the run's, e.g. ``+game.shooting_radius=50``."""
+    base, new = flatten(run_config), flatten(config)
+    changed = []
+    for key in sorted(k for k in new if k.split(".")[0] in EVALUATION_SECTIONS and new[k] != base[k]):
+        value = new[key]
+        if isinstance(value, list) and value[0] == value[1]:
+            value = value[0]
+        text = ",".join(f"{v:g}" for v in value) if isinstance(value, list) else (
+            f"{value:g}" if isinstance(value, float) else str(value))
+        changed.append(f"{key}={text}")
+    ident = f"heldout-n{episodes}-s{eval_seed}" + "".join(f"+{c}" for c in changed)
+    if len(ident) > 100:
+        digest = hashlib.sha256(ident.encode()).hexdigest()[:12]
+        ident = f"heldout-n{episodes}-s{eval_seed}+{digest}"
+    return ident
+
+
+def evaluation_seeds(eval_seed: int, episodes: int) -> np.ndarray:
+    """The held-out episode seeds: the same for every model evaluated with this seed."""
+    return episode_seeds(eval_seed, episodes, EVALUATION)
+
+
+def load_players(run_config: PEECConfig, policy_state: dict, device="cpu", query_rule=None) -> dict[str, ShadowPlayer]:
+    """The run's pursuer and evader, with the weights and state of a policy checkpoint."""
+    players = {}
+    for role in ("pursuer", "evader"):
+        player = ShadowPlayer(role, run_config, device, seed=0, lanes=1,
+                              query_rule=query_rule if role == "pursuer" else None)
+        player.load_state_dict(policy_state["players"][role])
+        players[role] = player
+    return players
+
+
+@torch.no_grad()
+def evaluate(run_config: PEECConfig, policy_state: dict, *, episodes: int | None = None,
+             eval_seed: int | None = None, overrides=(), device="cpu", query_rule=None) -> tuple[str, pd.DataFrame]:
+    """Play the held-out set with a run's policies; returns (eval set id, one record per episode)."""
+    episodes = run_config.evaluation.episodes if episodes is None else episodes
+    eval_seed = run_config.evaluation.seed if eval_seed is None else eval_seed
+    if episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    config = evaluation_config(run_config, overrides)
+    players = load_players(run_config, policy_state, device, query_rule)
+    seeds = evaluation_seeds(eval_seed, episodes)
+    records = play_episodes(config, seeds, players["pursuer"], players["evader"], deterministic=True, series=True)
+    return evaluation_set_id(episodes, eval_seed, run_config, config), records
+
+
+def choose_checkpoint(checkpoints: pd.DataFrame, curve: pd.DataFrame, which: str) -> int:
+    """The step (training episodes) of the policy checkpoint named by ``which``.
+
+    ``latest``: the last one; ``best``: the highest validation P_win (ties: the later);
+    a number: the checkpoint at that many training episodes.
+    """
+    steps = sorted(int(s) for s in checkpoints["step"].dropna())
+    if not steps:
+        raise UsageError("the run has no policy checkpoint: train it first (`peecctl train`)")
+    if which == "latest":
+        return steps[-1]
+    if which == "best":
+        wins = curve[curve["key"] == "validation/P_win"]
+        wins = wins[wins["episode"].isin(steps)]
+        if not len(wins):
+            return steps[-1]
+        best = wins.sort_values(["value", "episode"]).iloc[-1]
+        return int(best["episode"])
+    try:
+        step = int(which)
+    except ValueError:
+        raise UsageError(f"--checkpoint {which!r}: use latest, best or a number of training episodes") from None
+    if step not in steps:
+        raise UsageError(f"--checkpoint {step}: the run has checkpoints at {', '.join(map(str, steps))}")
+    return step
+
+
+def summary(records: pd.DataFrame) -> dict[str, float]:
+    """Outcome shares, mean length and queries of evaluation records (for the command's table)."""
+    outcome = records["outcome"]
+    return {
+        "episodes": int(len(records)),
+        "P_win": float((outcome == "capture").mean()),
+        "P_shot": float((outcome == "shot").mean()),
+        "P_timeout": float((outcome == "timeout").mean()),
+        "T_len": float(records["length"].mean()),
+        "queries": float(records["queries"].mean()),
+        "pursuer_payoff": float(records["pursuer_payoff"].mean()),
+    } if len(records) else {"episodes": 0, "P_win": math.nan}

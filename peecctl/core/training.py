@@ -1,0 +1,327 @@
+"""SHADOW co-training: pursuer and evader learn at the same time in B parallel episodes (SPEC section 4).
+
+The loop, one step of all B lanes at a time (:meth:`CoTraining.step`):
+
+1. both players act (TD3 steering with exploration noise, uniform during the warm-up; PPO
+   queries sampled), the game steps, the opponent models predict and record their
+   supervision, the Mediator builds the next internal states (:func:`rollout.step_players`);
+2. every transition goes to its player's sequence replay, the pursuer's query step to PPO's
+   rollout, with the episode starts that reset the memories;
+3. lanes whose episode ended start the next training episode (seeds from the "training"
+   stream of ``training.seed``; rho and r_sh drawn per episode); when all
+   ``training.episodes`` have started, finished lanes idle;
+4. learning: one TD3 update per player for every ``td3.update_every`` transitions after the
+   warm-up, a PPO update whenever its rollout is full, an opponent-model update whenever its
+   sequence buffer is full.
+
+Every ``training.validate_every`` finished episodes (and at the end) the current policies
+play the ``training.validation_episodes`` fixed validation episodes deterministically, on a
+memory of their own; the validation metrics, the means of the losses and of the training
+episodes since the last validation go to the sink (the run's metrics), and a checkpoint is
+written: the policies (kind "checkpoint", kept for every validation) and the whole training
+state (:meth:`CoTraining.state_dict`, written as "resume.pt", only the latest kept), from
+which :meth:`CoTraining.load_state_dict` continues exactly as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from peecctl.core.agents.networks import learner_seeds
+from peecctl.core.agents.shadow import ShadowPlayer
+from peecctl.core.config import PEECConfig
+from peecctl.core.errors import PeecError
+from peecctl.core.game import CAPTURE, SHOT, TIMEOUT, PEECGame
+from peecctl.core.mediator import Mediator
+from peecctl.core.rollout import play_episodes, step_players
+from peecctl.core.seeding import TRAINING, VALIDATION, episode_seeds
+
+STATE_VERSION = 1
+
+
+class TrainingDiverged(PeecError):
+    """A loss became NaN, infinite or larger than ``training.max_loss``."""
+
+
+class Sink(Protocol):
+    """Where training writes (a run's ``RunRecorder``, or :class:`MemorySink`)."""
+
+    @property
+    def should_stop(self) -> bool: ...
+
+    def log_metrics(self, rows: Iterable[Mapping[str, Any]]) -> Any: ...
+
+    def save_checkpoint(self, obj: Any, *, step: int | None = None, name: str | None = None,
+                        keep_last: int | None = None) -> Any: ...
+
+
+@dataclass
+class MemorySink:
+    """A sink that keeps everything in memory (tests, benchmarks, Python use)."""
+
+    rows: list[dict] = field(default_factory=list)
+    checkpoints: dict[str, Any] = field(default_factory=dict)
+    should_stop: bool = False
+
+    def log_metrics(self, rows) -> int:
+        rows = [dict(r) for r in rows]
+        self.rows.extend(rows)
+        return len(rows)
+
+    def save_checkpoint(self, obj, *, step=None, name=None, keep_last=None):
+        self.checkpoints[name or f"step-{step}"] = obj
+
+    def curve(self, key: str) -> list[float]:
+        return [r["value"] for r in self.rows if r["key"] == key]
+
+
+def validation_summary(records) -> dict[str, float]:
+    """The validation metrics of a set of episode records (SPEC section 6's definitions)."""
+    outcome = records["outcome"]
+    queries = records["queries"].to_numpy()
+    gaps = [np.diff(s).mean() for s in records["query_steps"] if len(s) >= 2]
+    return {
+        "P_win": float((outcome == "capture").mean()),
+        "P_shot": float((outcome == "shot").mean()),
+        "P_timeout": float((outcome == "timeout").mean()),
+        "C_ratio": float((queries / records["length"].to_numpy()).mean()),
+        "C_gap": float(np.mean(gaps)) if gaps else math.nan,
+        "T_len": float(records["length"].mean()),
+        "queries": float(queries.mean()),
+        "pursuer_payoff": float(records["pursuer_payoff"].mean()),
+        "evader_payoff": float(records["evader_payoff"].mean()),
+    }
+
+
+class CoTraining:
+    """Co-training of a SHADOW pursuer and a SHADOW evader.
+
+    Parameters: ``config`` the resolved config (its ``training`` section sets the budget and
+    protocol); ``device`` torch device for every network; ``query_rule`` a fixed query rule
+    for the pursuer in place of PPO (the baselines of issue 6).
+    """
+
+    def __init__(self, config: PEECConfig, device: str | torch.device = "cpu", query_rule=None):
+        self.config = config
+        tc = config.training
+        self.device = torch.device(device)
+        self.lanes = lanes = min(tc.parallel_episodes, tc.episodes)
+        pursuer_seed, evader_seed = learner_seeds(tc.seed, 2)
+        self.players = {
+            "pursuer": ShadowPlayer("pursuer", config, self.device, pursuer_seed, lanes, query_rule),
+            "evader": ShadowPlayer("evader", config, self.device, evader_seed, lanes),
+        }
+        for player in self.players.values():
+            player.explore = True
+        self.game = PEECGame(lanes, config.game, config.rewards)
+        self.mediator = Mediator(self.game)
+        self.validation_seeds = episode_seeds(tc.seed, tc.validation_episodes, VALIDATION)
+        # counters
+        self.episodes_started = 0
+        self.episodes_done = 0
+        self.transitions = 0              # valid transitions of all lanes
+        self.validations = 0
+        self.train_seconds = 0.0
+        # what happened since the last validation
+        self.losses: dict[str, list[float]] = defaultdict(list)
+        self.finished: list[tuple[int, int, float, float, int]] = []  # outcome, length, P_p, P_e, queries
+        self.payoff = np.zeros((2, lanes))
+        self.queries = np.zeros(lanes, dtype=np.int64)
+        self.episode_starts = np.zeros(lanes, dtype=bool)
+        self._start_episodes(np.arange(lanes))
+        self.obs = self.mediator.observations()
+
+    # -- episodes ---------------------------------------------------------------------------------
+
+    @property
+    def pursuer(self) -> ShadowPlayer:
+        return self.players["pursuer"]
+
+    @property
+    def evader(self) -> ShadowPlayer:
+        return self.players["evader"]
+
+    @property
+    def done(self) -> bool:
+        return self.episodes_done >= self.config.training.episodes
+
+    def _start_episodes(self, lanes: np.ndarray) -> np.ndarray:
+        """Start the next training episodes in ``lanes`` (as many as the budget has left)."""
+        lanes = lanes[: max(0, self.config.training.episodes - self.episodes_started)]
+        if len(lanes):
+            seeds = episode_seeds(self.config.training.seed, len(lanes), TRAINING, start=self.episodes_started)
+            self.game.reset(seeds, lanes)
+            self.mediator.reset(lanes)
+            mask = np.zeros(self.lanes, dtype=bool)
+            mask[lanes] = True
+            for player in self.players.values():
+                player.reset_lanes(mask)
+            self.episode_starts |= mask
+            self.payoff[:, lanes] = 0.0
+            self.queries[lanes] = 0
+            self.episodes_started += len(lanes)
+        return lanes
+
+    # -- one step ---------------------------------------------------------------------------------
+
+    def step(self) -> None:
+        """One step of every lane, then whatever learning is due."""
+        tic = time.perf_counter()
+        obs_p, obs_e = self.obs
+        starts = self.episode_starts.copy()
+        step = step_players(self.game, self.mediator, self.pursuer, self.evader, obs_p, obs_e, deterministic=False)
+        info = step.info
+        valid = info.active
+        self.pursuer.record_opponent(self.game.evader_xy, info.observed, valid)
+        self.evader.record_opponent(self.game.pursuer_xy, info.observed, valid)
+        done_flags = (info.terminated, info.truncated, starts, valid)
+        self.pursuer.observe(obs_p, step.steer_pursuer, step.query, info.reward_pursuer, step.next_obs_pursuer,
+                             *done_flags)
+        self.evader.observe(obs_e, step.steer_evader, None, info.reward_evader, step.next_obs_evader, *done_flags)
+
+        self.transitions += int(valid.sum())
+        self.payoff[0] += info.reward_pursuer
+        self.payoff[1] += info.reward_evader
+        self.queries += info.query
+        self.episode_starts[:] = False
+        ended = np.flatnonzero(valid & (info.terminated | info.truncated))
+        for lane in ended:
+            self.finished.append((int(info.outcome[lane]), int(self.game.step_count[lane]),
+                                  float(self.payoff[0, lane]), float(self.payoff[1, lane]), int(self.queries[lane])))
+        self.episodes_done += len(ended)
+        if len(self._start_episodes(ended)):
+            self.obs = self.mediator.observations(step.pursuer_estimate, step.evader_estimate)
+        else:
+            self.obs = (step.next_obs_pursuer, step.next_obs_evader)
+        for (role, player), obs in zip(self.players.items(), self.obs, strict=True):
+            for module, losses in player.learn(obs):
+                self._record(role, module, losses)
+        self.train_seconds += time.perf_counter() - tic
+
+    def _record(self, role: str, module: str, losses: Mapping[str, float]) -> None:
+        limit = self.config.training.max_loss
+        for name, value in losses.items():
+            value = float(value)
+            if name.endswith("loss") and not (math.isfinite(value) and abs(value) <= limit):
+                raise TrainingDiverged(
+                    f"the {role}'s {module} {name} is {value:g} at training episode {self.episodes_done} "
+                    f"(limit {limit:g}); the run stops here, its last good checkpoint is the last validation's"
+                )
+            self.losses[f"{role}/{module}/{name}"].append(value)
+
+    # -- validation -------------------------------------------------------------------------------
+
+    @property
+    def validation_due(self) -> bool:
+        every = self.config.training.validate_every
+        return self.episodes_done >= (self.validations + 1) * every or (self.done and self._unvalidated_end())
+
+    def _unvalidated_end(self) -> bool:
+        return self.validations * self.config.training.validate_every < self.episodes_done
+
+    def validate(self) -> list[dict]:
+        """Play the validation episodes deterministically; metric rows of this validation."""
+        with self.pursuer.separate_memory(), self.evader.separate_memory():
+            records = play_episodes(self.config, self.validation_seeds, self.pursuer, self.evader, deterministic=True)
+        self.validations += 1
+        step, episode = self.transitions, self.episodes_done
+        rows = [{"key": f"validation/{k}", "step": step, "episode": episode, "value": v}
+                for k, v in validation_summary(records).items()]
+        rows += [{"key": f"train/{k}", "step": step, "episode": episode, "value": float(np.mean(v))}
+                 for k, v in sorted(self.losses.items())]
+        if self.finished:
+            done = np.array(self.finished, dtype=float)
+            rows += [{"key": f"train/{k}", "step": step, "episode": episode, "value": float(v)} for k, v in {
+                "P_win": np.mean(done[:, 0] == CAPTURE), "P_shot": np.mean(done[:, 0] == SHOT),
+                "P_timeout": np.mean(done[:, 0] == TIMEOUT), "T_len": done[:, 1].mean(),
+                "pursuer_payoff": done[:, 2].mean(), "evader_payoff": done[:, 3].mean(),
+                "queries": done[:, 4].mean(),
+            }.items()]
+        if self.train_seconds > 0:
+            rows.append({"key": "speed/episodes_per_s", "step": step, "episode": episode,
+                         "value": episode / self.train_seconds})
+        self.losses.clear()
+        self.finished.clear()
+        return rows
+
+    # -- the whole run ----------------------------------------------------------------------------
+
+    def run(self, sink: Sink, progress: Callable[[CoTraining, dict | None], None] | None = None) -> dict | None:
+        """Train until the budget is spent or the sink asks to stop; returns the last validation."""
+        last = None
+        while not self.done and not sink.should_stop:
+            self.step()
+            if self.validation_due:
+                rows = self.validate()
+                last = {r["key"]: r["value"] for r in rows}
+                sink.log_metrics(rows)
+                self.save(sink)
+            if progress is not None:
+                progress(self, last)
+        return last
+
+    def save(self, sink: Sink) -> None:
+        """The policies at this validation, and the whole state for resuming (latest only)."""
+        from peecctl.core.serialization import pack
+
+        sink.save_checkpoint(pack(self.policy_state_dict()), step=self.episodes_done)
+        sink.save_checkpoint(pack(self.state_dict()), name="resume.pt")
+
+    # -- checkpoints ------------------------------------------------------------------------------
+
+    def policy_state_dict(self) -> dict:
+        """What evaluation needs: every player's modules (weights, and the rest of their state)."""
+        return {"version": STATE_VERSION, "episodes": self.episodes_done,
+                "players": {role: p.state_dict(with_experience=False) for role, p in self.players.items()}}
+
+    def state_dict(self) -> dict:
+        """Everything that continues this run exactly: learners with their replays and rollouts,
+        the game, the Mediator, the counters."""
+        g, m = self.game, self.mediator
+        return {
+            "version": STATE_VERSION, "episodes": self.episodes_done,
+            "players": {role: p.state_dict(with_experience=True) for role, p in self.players.items()},
+            "game": {k: getattr(g, k).copy() for k in _GAME_ARRAYS},
+            "mediator": {k: getattr(m, k).copy() for k in _MEDIATOR_ARRAYS},
+            "counters": {"episodes_started": self.episodes_started, "episodes_done": self.episodes_done,
+                         "transitions": self.transitions, "validations": self.validations,
+                         "train_seconds": self.train_seconds},
+            "since_validation": {"losses": {k: list(v) for k, v in self.losses.items()},
+                                 "finished": [list(f) for f in self.finished]},
+            "lanes": {"payoff": self.payoff.copy(), "queries": self.queries.copy(),
+                      "episode_starts": self.episode_starts.copy(), "obs_pursuer": self.obs[0].copy(),
+                      "obs_evader": self.obs[1].copy()},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state.get("version") != STATE_VERSION:
+            raise PeecError(f"checkpoint state version {state.get('version')} is not {STATE_VERSION}")
+        for role, player in self.players.items():
+            player.load_state_dict(state["players"][role])
+        for k in _GAME_ARRAYS:
+            setattr(self.game, k, np.array(state["game"][k]))
+        for k in _MEDIATOR_ARRAYS:
+            setattr(self.mediator, k, np.array(state["mediator"][k]))
+        c = state["counters"]
+        self.episodes_started, self.episodes_done = c["episodes_started"], c["episodes_done"]
+        self.transitions, self.validations = c["transitions"], c["validations"]
+        self.train_seconds = c["train_seconds"]
+        self.losses = defaultdict(list, {k: list(v) for k, v in state["since_validation"]["losses"].items()})
+        self.finished = [tuple(f) for f in state["since_validation"]["finished"]]
+        lanes = state["lanes"]
+        self.payoff, self.queries = np.array(lanes["payoff"]), np.array(lanes["queries"])
+        self.episode_starts = np.array(lanes["episode_starts"])
+        self.obs = (np.array(lanes["obs_pursuer"]), np.array(lanes["obs_evader"]))
+
+
+_GAME_ARRAYS = ("x", "y", "psi", "cos_psi", "sin_psi", "speed", "speed_ratio", "shooting_radius",
+                "step_count", "outcome", "seeds", "keys")
+_MEDIATOR_ARRAYS = ("last_evader_state", "last_pursuer_state", "t0", "observed_now")

@@ -1,0 +1,89 @@
+"""Co-training: a tiny but real run records its curve and checkpoints, resumes exactly, stops on divergence."""
+
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from peecctl.core.serialization import pack, unpack
+from peecctl.core.training import CoTraining, MemorySink, TrainingDiverged
+
+
+def comparable(rows):
+    return [(r["key"], r["episode"], r["step"], r["value"]) for r in rows if not r["key"].startswith("speed/")]
+
+
+def test_a_tiny_run_validates_checkpoints_and_updates_every_learner(tiny_config):
+    trainer = CoTraining(tiny_config(episodes=16))
+    actor_before = {k: v.clone() for k, v in trainer.pursuer.navigation.actor.state_dict().items()}
+    sink = MemorySink()
+    last = trainer.run(sink)
+    assert trainer.episodes_done == 16 and trainer.validations == 2
+    assert set(sink.checkpoints) == {"step-8", "step-16", "resume.pt"}
+    assert len(sink.curve("validation/P_win")) == 2
+    assert last["validation/P_win"] + last["validation/P_shot"] + last["validation/P_timeout"] == pytest.approx(1.0)
+    keys = {r["key"] for r in sink.rows}
+    for module in ("pursuer/navigation/critic_loss", "evader/navigation/critic_loss", "pursuer/query/policy_loss",
+                   "pursuer/opponent_model/loss", "evader/opponent_model/loss"):
+        assert f"train/{module}" in keys, module
+    assert trainer.pursuer.td3_updates > 0 and trainer.evader.td3_updates > 0
+    actor_after = trainer.pursuer.navigation.actor.state_dict()
+    assert any(not torch.equal(actor_before[k], actor_after[k]) for k in actor_before)
+    # every finished training episode was counted once, across all lanes
+    assert sum(r["value"] > 0 for r in sink.rows if r["key"] == "train/T_len") == 2
+
+
+def test_the_same_seed_gives_the_same_numbers(tiny_config):
+    a, b = MemorySink(), MemorySink()
+    CoTraining(tiny_config(episodes=8)).run(a)
+    CoTraining(tiny_config(episodes=8)).run(b)
+    assert comparable(a.rows) == comparable(b.rows)
+    c = MemorySink()
+    CoTraining(tiny_config("training.seed=1", episodes=8)).run(c)
+    assert comparable(c.rows) != comparable(a.rows)
+
+
+def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(tiny_config):
+    config = tiny_config(episodes=24)
+    whole = MemorySink()
+    uninterrupted = CoTraining(config)
+    uninterrupted.run(whole)
+
+    first = CoTraining(config)
+    parts = MemorySink()
+    for _ in range(150):  # stop between two validations, as a kill would
+        first.step()
+        if first.validation_due:
+            parts.log_metrics(first.validate())
+            first.save(parts)
+    assert 8 <= first.episodes_done < 24
+    buffer = io.BytesIO()
+    torch.save(pack(first.state_dict()), buffer)
+    buffer.seek(0)
+    resumed = CoTraining(config)
+    resumed.load_state_dict(unpack(torch.load(buffer, weights_only=True)))
+    resumed.run(parts)
+    assert comparable(parts.rows) == comparable(whole.rows)
+    for a, b in zip(uninterrupted.pursuer.navigation.actor.parameters(), resumed.pursuer.navigation.actor.parameters(),
+                    strict=True):
+        assert torch.equal(a, b)
+
+
+def test_validation_leaves_the_training_memory_untouched(tiny_config):
+    trainer = CoTraining(tiny_config(episodes=16))
+    for _ in range(40):
+        trainer.step()
+    hidden = [h.clone() for h in trainer.pursuer.navigation.hidden]
+    model_hidden = [h.clone() for h in trainer.pursuer.opponent_model.hidden]
+    trainer.validate()
+    assert all(torch.equal(a, b) for a, b in zip(hidden, trainer.pursuer.navigation.hidden, strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(model_hidden, trainer.pursuer.opponent_model.hidden, strict=True))
+    assert trainer.pursuer.explore and trainer.evader.explore
+
+
+def test_an_exploding_loss_stops_the_run_naming_the_network(tiny_config):
+    trainer = CoTraining(tiny_config("training.max_loss=1e-12", episodes=16))
+    with pytest.raises(TrainingDiverged, match=r"the (pursuer|evader)'s (navigation|query|opponent_model) \w*loss"):
+        trainer.run(MemorySink())
+    assert np.isfinite(trainer.transitions)
