@@ -4,12 +4,14 @@
 
 Runs on one core (BLAS threads pinned to 1; the game itself is single-threaded NumPy).
 Each measurement steps the game with random steering and a query on 3% of steps, resets the
-episodes that end (the reset cost is included), and counts one game step per running episode.
+episodes that end (the reset cost is included), and counts one game step per running episode;
+the "step only" rows measure the step alone (no episode ends, no queries).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -19,17 +21,21 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from peecctl.core.config import GameConfig  # noqa: E402
 from peecctl.core.envs import PEECPursuerEnv  # noqa: E402
 from peecctl.core.game import PEECGame  # noqa: E402
 
 
-def batched_steps_per_second(batch: int, seconds: float) -> float:
+def batched_steps_per_second(batch: int, seconds: float, resets: bool = True) -> float:
+    """With ``resets=False`` no episode ends (capture radius 1 mm, no time limit, no queries):
+    the cost of the step alone."""
     rng = np.random.default_rng(0)
-    game = PEECGame(batch)
+    game = PEECGame(batch) if resets else PEECGame(
+        batch, dataclasses.replace(GameConfig(), capture_radius=1e-3, horizon=1e12))
     game.reset(np.arange(batch))
     next_seed = batch
     steers = rng.uniform(-1, 1, (64, 2, batch))
-    queries = rng.random((64, batch)) < 0.03
+    queries = (rng.random((64, batch)) < 0.03) & resets
     steps, k = 0, 0
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
@@ -67,9 +73,10 @@ def main() -> None:
     args = parser.parse_args()
     loop = gym_loop_steps_per_second(args.seconds)
     rows = [{"form": "Gymnasium view, Python loop (B=1)", "batch": 1, "steps_per_s": loop, "vs_loop": 1.0}]
-    for batch in (1, 64, 1024, 16384):
-        rate = batched_steps_per_second(batch, args.seconds)
-        rows.append({"form": "PEECGame batched", "batch": batch, "steps_per_s": rate, "vs_loop": rate / loop})
+    for batch in (1, 64, 1024, 4096, 16384):
+        for resets, form in ((True, "PEECGame, ended episodes reset"), (False, "PEECGame, step only")):
+            rate = batched_steps_per_second(batch, args.seconds, resets)
+            rows.append({"form": form, "batch": batch, "steps_per_s": rate, "vs_loop": rate / loop})
     if args.json:
         print(json.dumps(rows, indent=2))
         return

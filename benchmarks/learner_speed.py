@@ -4,10 +4,13 @@ acting milliseconds per batched step, and what they project for the 20,000-episo
     python benchmarks/learner_speed.py                 # the tables in docs/learners.md
     python benchmarks/learner_speed.py --quick         # fewer repeats
     python benchmarks/learner_speed.py --td3-grid      # also TD3 at other sequence lengths / burn-ins
+    python benchmarks/learner_speed.py --learning-check --hidden 64 --update-every 16
+                                                       # does TD3 learn the same with bf16 as with fp32?
 
 Data are synthetic but shaped like training's: 18-float observations, episodes of about
 ``--mean-length`` steps per lane, SPEC's networks (hidden 256) and the config defaults. The
-machine is shared and noisy: each figure is the median over ``--repeats`` timed runs.
+machine is shared and noisy: each figure is the median over ``--repeats`` timed runs, with the
+best run beside it; the projection uses the medians.
 """
 
 from __future__ import annotations
@@ -23,15 +26,29 @@ import torch
 from peecctl.core.agents.opponent_model import OpponentModel
 from peecctl.core.agents.ppo import RecurrentPPO
 from peecctl.core.agents.replay import SequenceReplay
+from peecctl.core.agents.scripted import ScriptedEvader
 from peecctl.core.agents.td3 import RecurrentTD3
 from peecctl.core.config import AgentConfig, GameConfig
-from peecctl.core.mediator import OBSERVATION_DIM
+from peecctl.core.game import CAPTURE, PEECGame
+from peecctl.core.mediator import FIELD, OBSERVATION_DIM, Mediator
 
 GAME = GameConfig()
 
 
-def timed(fn, repeats: int, number: int = 1) -> float:
-    """Median milliseconds of one ``fn()`` call over ``repeats`` runs of ``number`` calls (after a warm-up)."""
+class Timing(float):
+    """Milliseconds: the median over the timed runs (the value), with their minimum beside it."""
+
+    def __new__(cls, runs):
+        self = super().__new__(cls, statistics.median(runs))
+        self.best = min(runs)
+        return self
+
+    def __sub__(self, other):
+        return Timing([float(self) - float(other), self.best - float(other)])
+
+
+def timed(fn, repeats: int, number: int = 1) -> Timing:
+    """Milliseconds of one ``fn()`` call over ``repeats`` runs of ``number`` calls (after a warm-up)."""
     fn()
     runs = []
     for _ in range(repeats):
@@ -39,7 +56,7 @@ def timed(fn, repeats: int, number: int = 1) -> float:
         for _ in range(number):
             fn()
         runs.append((time.perf_counter() - tic) / number * 1000)
-    return statistics.median(runs)
+    return Timing(runs)
 
 
 def episode_flags(rng, steps, lanes, mean_length):
@@ -179,6 +196,80 @@ def projection(config: AgentConfig, rows, lanes, episodes, mean_length, amp):
     return td3_updates, parts
 
 
+def learning_check(amp: str, hidden: int, memory: str, lr: float, update_every: int, steps: int, seed: int,
+                   lanes: int = 64) -> dict:
+    """Train a TD3 pursuer to chase a slower scripted evader, then evaluate it deterministically.
+
+    A dense task that TD3 learns in a few thousand updates, so precisions can be compared:
+    rho in [0.3, 0.8], no shooting (r_sh pinned to 1 cm), queries every 10 steps, reward =
+    progress towards the evader (m / v_ref per step) + 10 on capture. Evaluation: 128
+    held-out episodes, deterministic steering; the scripted pursuer reaches P_win 0.98.
+    """
+    game_config = dataclasses.replace(GAME, speed_ratio=(0.3, 0.8), shooting_radius=(0.01, 0.01))
+    config = dataclasses.replace(AgentConfig(), amp=amp, hidden_dim=hidden, memory=memory, lr=lr,
+                                 td3=dataclasses.replace(AgentConfig().td3, warmup_steps=5000,
+                                                         update_every=update_every))
+    agent = RecurrentTD3(OBSERVATION_DIM, config, seed=seed, lanes=lanes)
+    replay = SequenceReplay(lanes, OBSERVATION_DIM, 1_000_000)
+    evader = ScriptedEvader()
+
+    def queries(obs):
+        t = np.rint(obs[:, FIELD["time"]] * GAME.max_steps).astype(int)
+        return (t > 0) & (t % 10 == 0)
+
+    game = PEECGame(lanes, game_config)
+    mediator = Mediator(game)
+    next_seed = [10**6 * (seed + 1)]
+
+    def start(slots):
+        game.reset(np.arange(next_seed[0], next_seed[0] + len(slots)), slots)
+        mediator.reset(slots)
+        next_seed[0] += len(slots)
+
+    start(np.arange(lanes))
+    starts = np.ones(lanes, bool)
+    agent.reset_hidden(starts)
+    obs, obs_e = mediator.observations()
+    transitions = updates = 0
+    tic = time.perf_counter()
+    for _ in range(steps):
+        action = agent.act(obs, explore=True, uniform=transitions < config.td3.warmup_steps)
+        before = game.distance()
+        info = game.step(action, evader(obs_e), queries(obs))
+        mediator.update(info)
+        # the learner scales rewards by reward_scale (0.01): this adds 1 per v_ref of progress
+        reward = np.where(info.active, (before - info.distance) / GAME.reference_speed * 100
+                          + 1000.0 * (info.outcome == CAPTURE), 0.0)
+        next_obs, next_obs_e = mediator.observations()
+        replay.add(obs, action, reward, next_obs, info.terminated, info.truncated, starts, valid=info.active)
+        transitions += int(info.active.sum())
+        ended = np.flatnonzero(info.terminated | info.truncated)
+        starts = np.zeros(lanes, bool)
+        if len(ended):
+            start(ended)
+            starts[ended] = True
+            agent.reset_hidden(starts)
+            next_obs, next_obs_e = mediator.observations()
+        obs, obs_e = next_obs, next_obs_e
+        if transitions >= config.td3.warmup_steps:
+            for _ in range((transitions - config.td3.warmup_steps) // update_every - updates):
+                agent.update(agent.sample(replay))
+                updates += 1
+    episodes = 128
+    game = PEECGame(episodes, game_config)
+    game.reset(np.arange(episodes) + 99_000_000)
+    mediator = Mediator(game)
+    mediator.reset()
+    agent.reset_hidden(np.ones(episodes, bool))
+    obs, obs_e = mediator.observations()
+    while not game.done.all():
+        info = game.step(agent.act(obs, explore=False), evader(obs_e), queries(obs))
+        mediator.update(info)
+        obs, obs_e = mediator.observations()
+    return {"amp": amp, "updates": updates, "P_win": float(np.mean(game.outcome == CAPTURE)),
+            "mean_length": float(game.step_count.mean()), "seconds": time.perf_counter() - tic}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
@@ -188,8 +279,22 @@ def main() -> None:
     parser.add_argument("--lanes", type=int, default=256, help="parallel episodes of the projection")
     parser.add_argument("--episodes", type=int, default=20_000)
     parser.add_argument("--mean-length", type=int, default=300, help="mean episode length (steps)")
+    parser.add_argument("--learning-check", action="store_true", help="TD3 chase task, bf16 vs fp32")
+    parser.add_argument("--hidden", type=int, default=64, help="learning check: hidden width")
+    parser.add_argument("--memory", default="lstm", help="learning check: lstm or none")
+    parser.add_argument("--lr", type=float, default=1e-3, help="learning check: learning rate")
+    parser.add_argument("--update-every", type=int, default=16, help="learning check: transitions per update")
+    parser.add_argument("--steps", type=int, default=1500, help="learning check: batched steps of 64 lanes")
+    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.learning_check:
+        print("| precision | updates | P_win (128 held-out) | mean length | seconds |\n|---|---|---|---|---|")
+        for amp in ("bf16", "off"):
+            r = learning_check(amp, args.hidden, args.memory, args.lr, args.update_every, args.steps, args.seed)
+            print(f"| {amp} | {r['updates']} | {r['P_win']:.3f} | {r['mean_length']:.0f} | {r['seconds']:.0f} |",
+                  flush=True)
+        return
     repeats = 3 if args.quick else args.repeats
     config = AgentConfig()
     rng = np.random.default_rng(0)
@@ -200,9 +305,9 @@ def main() -> None:
     rows += ppo_rows(config, args.lanes, repeats, args.mean_length)
     rows += opponent_model_rows(config, args.lanes, repeats, args.mean_length)
     rows += acting_rows(config, (64, 256, 512), repeats)
-    print("| what | shape | precision | ms |\n|---|---|---|---|")
+    print("| what | shape | precision | ms (median) | ms (best) |\n|---|---|---|---|---|")
     for name, detail, amp, ms in rows:
-        print(f"| {name} | {detail} | {amp} | {ms:.2f} |")
+        print(f"| {name} | {detail} | {amp} | {ms:.2f} | {ms.best:.2f} |")
 
     for amp in ("off", "bf16"):
         updates, parts = projection(config, rows, args.lanes, args.episodes, args.mean_length, amp)

@@ -33,7 +33,7 @@ def test_train_writes_a_finished_run_its_curve_and_a_checkpoint_that_loads(cli, 
     run = store.runs().iloc[0]
     assert run["status"] == "FINISHED" and run["method"] == "shadow" and run["name"] == "tiny"
     curve = store.metrics(run["id"], key="validation/P_win")
-    assert list(curve["episode"]) == [8]
+    assert list(curve["episode"]) == [0, 8]
     state = unpack(load_checkpoint(store, run["id"]))
     assert state["episodes"] == 8
     from peecctl.core.config import from_dict

@@ -11,7 +11,8 @@ from peecctl.core.training import CoTraining, MemorySink, TrainingDiverged
 
 
 def comparable(rows):
-    return [(r["key"], r["episode"], r["step"], r["value"]) for r in rows if not r["key"].startswith("speed/")]
+    return [(r["key"], r["episode"], r["step"], r["value"]) for r in rows
+            if not r["key"].startswith(("speed/", "time/"))]
 
 
 def test_a_tiny_run_validates_checkpoints_and_updates_every_learner(tiny_config):
@@ -21,7 +22,7 @@ def test_a_tiny_run_validates_checkpoints_and_updates_every_learner(tiny_config)
     last = trainer.run(sink)
     assert trainer.episodes_done == 16 and trainer.validations == 2
     assert set(sink.checkpoints) == {"step-8", "step-16", "resume.pt"}
-    assert len(sink.curve("validation/P_win")) == 2
+    assert len(sink.curve("validation/P_win")) == 3  # the untrained policies, then two validations
     assert last["validation/P_win"] + last["validation/P_shot"] + last["validation/P_timeout"] == pytest.approx(1.0)
     keys = {r["key"] for r in sink.rows}
     for module in ("pursuer/navigation/critic_loss", "evader/navigation/critic_loss", "pursuer/query/policy_loss",
@@ -52,6 +53,7 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(tiny_config):
 
     first = CoTraining(config)
     parts = MemorySink()
+    first.validate_untrained(parts)
     for _ in range(150):  # stop between two validations, as a kill would
         first.step()
         if first.validation_due:

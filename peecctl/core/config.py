@@ -99,7 +99,7 @@ class TD3Config:
         25_000, "transitions (all lanes together) acted with uniform random steering before the first update", ge=0
     )
     update_every: int = _field(
-        256, "transitions added to the replay (all lanes together) per TD3 update (critic step)", ge=1
+        512, "transitions added to the replay (all lanes together) per TD3 update (critic step)", ge=1
     )
 
 
@@ -178,7 +178,7 @@ class TrainingConfig:
     seed: int = _field(0, "seed of the training episodes and of every learner", ge=0)
     validate_every: int = _field(250, "validation every this many training episodes", ge=1)
     validation_episodes: int = _field(50, "episodes of one validation (fixed seeds, deterministic policies)", ge=1)
-    parallel_episodes: int = _field(64, "training episodes played at once (lanes of the batched game)", ge=1)
+    parallel_episodes: int = _field(256, "training episodes played at once (lanes of the batched game); the TD3 and PPO schedules in docs/learners.md assume 256", ge=1)
     max_loss: float = _field(1e6, "a loss above this (or NaN) stops the run as FAILED, naming the network", gt=0)
     torch_threads: int = _field(0, "torch CPU threads (0: one per core)", ge=0)
 

@@ -130,6 +130,7 @@ class CoTraining:
         self.transitions = 0              # valid transitions of all lanes
         self.validations = 0
         self.train_seconds = 0.0
+        self.phase_seconds: dict[str, float] = defaultdict(float)  # acting, experience, validation
         # what happened since the last validation
         self.losses: dict[str, list[float]] = defaultdict(list)
         self.finished: list[tuple[int, int, float, float, int]] = []  # outcome, length, P_p, P_e, queries
@@ -178,6 +179,8 @@ class CoTraining:
         obs_p, obs_e = self.obs
         starts = self.episode_starts.copy()
         step = step_players(self.game, self.mediator, self.pursuer, self.evader, obs_p, obs_e, deterministic=False)
+        toc = time.perf_counter()
+        self.phase_seconds["acting"] += toc - tic
         info = step.info
         valid = info.active
         self.pursuer.record_opponent(self.game.evader_xy, info.observed, valid)
@@ -201,9 +204,12 @@ class CoTraining:
             self.obs = self.mediator.observations(step.pursuer_estimate, step.evader_estimate)
         else:
             self.obs = (step.next_obs_pursuer, step.next_obs_evader)
+        learn = time.perf_counter()
+        self.phase_seconds["experience"] += learn - toc
         for (role, player), obs in zip(self.players.items(), self.obs, strict=True):
             for module, losses in player.learn(obs):
                 self._record(role, module, losses)
+        self.phase_seconds["learning"] += time.perf_counter() - learn
         self.train_seconds += time.perf_counter() - tic
 
     def _record(self, role: str, module: str, losses: Mapping[str, float]) -> None:
@@ -227,14 +233,23 @@ class CoTraining:
     def _unvalidated_end(self) -> bool:
         return self.validations * self.config.training.validate_every < self.episodes_done
 
-    def validate(self) -> list[dict]:
-        """Play the validation episodes deterministically; metric rows of this validation."""
+    def _validate_rows(self, count: bool = True) -> list[dict]:
+        tic = time.perf_counter()
         with self.pursuer.separate_memory(), self.evader.separate_memory():
             records = play_episodes(self.config, self.validation_seeds, self.pursuer, self.evader, deterministic=True)
-        self.validations += 1
-        step, episode = self.transitions, self.episodes_done
-        rows = [{"key": f"validation/{k}", "step": step, "episode": episode, "value": v}
+        self.phase_seconds["validation"] += time.perf_counter() - tic
+        self.validations += count
+        return [{"key": f"validation/{k}", "step": self.transitions, "episode": self.episodes_done, "value": v}
                 for k, v in validation_summary(records).items()]
+
+    def validate_untrained(self, sink: Sink) -> None:
+        """Validate the untrained policies (episode 0), so every curve starts where learning did."""
+        sink.log_metrics(self._validate_rows(count=False))
+
+    def validate(self) -> list[dict]:
+        """Play the validation episodes deterministically; metric rows of this validation."""
+        rows = self._validate_rows()
+        step, episode = self.transitions, self.episodes_done
         rows += [{"key": f"train/{k}", "step": step, "episode": episode, "value": float(np.mean(v))}
                  for k, v in sorted(self.losses.items())]
         if self.finished:
@@ -248,6 +263,11 @@ class CoTraining:
         if self.train_seconds > 0:
             rows.append({"key": "speed/episodes_per_s", "step": step, "episode": episode,
                          "value": episode / self.train_seconds})
+        # where the wall time went so far (cumulative seconds); not part of the learning state
+        timings = {f"time/{k}_s": v for k, v in self.phase_seconds.items()}
+        for role, player in self.players.items():
+            timings.update({f"time/{role}/{m}_s": v for m, v in player.update_seconds.items()})
+        rows += [{"key": k, "step": step, "episode": episode, "value": v} for k, v in sorted(timings.items())]
         self.losses.clear()
         self.finished.clear()
         return rows
@@ -257,6 +277,8 @@ class CoTraining:
     def run(self, sink: Sink, progress: Callable[[CoTraining, dict | None], None] | None = None) -> dict | None:
         """Train until the budget is spent or the sink asks to stop; returns the last validation."""
         last = None
+        if self.episodes_done == 0 and not sink.should_stop:
+            self.validate_untrained(sink)
         while not self.done and not sink.should_stop:
             self.step()
             if self.validation_due:

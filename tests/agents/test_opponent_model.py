@@ -71,18 +71,18 @@ def test_the_loss_is_specs_formula():
 
 
 def test_the_loss_falls_and_sigma_grows_with_the_time_since_the_last_observation():
-    config = small_config(lr=1e-2, opponent_model={"sequence_length": 48, "minibatches": 4, "epochs": 2})
-    model = OpponentModel(config, GAME, seed=0, lanes=64)
-    opponent = StraightLineOpponent(64, seed=0, p_observe=0.15)
+    config = small_config(lr=1e-2, opponent_model={"sequence_length": 24, "minibatches": 4, "epochs": 2})
+    model = OpponentModel(config, GAME, seed=0, lanes=128)
+    opponent = StraightLineOpponent(128, seed=0, p_observe=0.15)
     losses = []
     for _ in range(50):
-        opponent.run(model, 48)
+        opponent.run(model, 24)
         assert model.ready
         stats = model.update()
-        assert 0 < stats["targets"] < 64 * 48  # supervised only where observed
+        assert 0 < stats["targets"] < 128 * 24  # supervised only where observed
         losses.append(stats["loss"])
     assert np.mean(losses[-5:]) < np.mean(losses[:5]) - 0.3
-    _, sigma, elapsed = map(np.concatenate, zip(*opponent.run(model, 96, record=False), strict=True))
+    _, sigma, elapsed = map(np.concatenate, zip(*opponent.run(model, 64, record=False), strict=True))
     assert sigma.min() > 0
     early, late = sigma[elapsed <= 3].mean(), sigma[(elapsed >= 15) & (elapsed <= 40)].mean()
     assert late > 1.5 * early, (early, late)

@@ -10,6 +10,8 @@ they act, store experience and update.
 
 from __future__ import annotations
 
+import time
+from collections import defaultdict
 from contextlib import contextmanager
 
 import numpy as np
@@ -42,6 +44,7 @@ class LearningPlayer:
         self.explore = False  # training sets True: exploration noise, sampled actions, warm-up
         self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
         self.transitions = 0  # valid transitions observed so far (all lanes)
+        self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates
 
     @property
     def modules(self) -> dict:
@@ -84,7 +87,14 @@ class LearningPlayer:
         """Run the updates that are due; ``obs`` the internal states the next step acts on.
         Returns ``(module name, losses)`` for each update made."""
         model = self.opponent_model
-        return [("opponent_model", model.update())] if model is not None and model.ready else []
+        return [self.timed("opponent_model", model.update)] if model is not None and model.ready else []
+
+    def timed(self, module: str, update) -> tuple[str, dict]:
+        """Run ``update()``, adding its wall time to ``update_seconds[module]``."""
+        tic = time.perf_counter()
+        losses = update()
+        self.update_seconds[module] += time.perf_counter() - tic
+        return module, losses
 
     # -- evaluation on a memory of its own ----------------------------------------------------
 

@@ -86,10 +86,10 @@ class ShadowPlayer(LearningPlayer):
         if self.transitions >= max(td3.warmup_steps, 1):
             due = (self.transitions - td3.warmup_steps) // td3.update_every - self.td3_updates
             for _ in range(max(0, due)):
-                done.append(("navigation", self.navigation.update(self.navigation.sample(self.replay))))
+                done.append(self.timed("navigation", lambda: self.navigation.update(self.navigation.sample(self.replay))))
                 self.td3_updates += 1
         if self.rollout is not None and self.rollout.full:
-            done.append(("query", self.query.update(self.rollout, self.query.value(obs))))
+            done.append(self.timed("query", lambda: self.query.update(self.rollout, self.query.value(obs))))
             self.rollout = self.query.new_rollout()
         return done + super().learn(obs)
 
