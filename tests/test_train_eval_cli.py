@@ -144,3 +144,26 @@ def test_resume_after_sigterm_matches_the_uninterrupted_run(cli, tmp_path):
     got = store.metrics(run_id, key=keys)[["key", "episode", "value"]].reset_index(drop=True)
     want = whole.metrics(whole_id, key=keys)[["key", "episode", "value"]].reset_index(drop=True)
     assert got.equals(want)
+
+
+def test_report_replays_the_stored_episodes_for_its_trajectory_figure(cli, tmp_path):
+    from peecctl.core.config import from_dict
+    from peecctl.core.evaluation import replay_positions
+
+    db = tmp_path / "runs.db"
+    assert train(cli, db, "--episodes", 8, "--name", "a").exit_code == 0
+    assert cli("--db", db, "eval", "a", "--episodes", 12, "--set", "game.shooting_radius=60").exit_code == 0
+    store = Store(str(db))
+    run_id = store.resolve_run("a")
+    stored = store.episodes(run_id)
+    replayed = replay_positions(from_dict(store.run(run_id)["config"]), unpack(load_checkpoint(store, run_id)), stored)
+    assert replayed["length"].tolist() == stored["length"].tolist()
+    assert replayed["outcome"].tolist() == stored["outcome"].tolist()
+    assert replayed["query_steps"].tolist() == stored["query_steps"].tolist()
+    assert all(len(xy) == n + 1 for xy, n in zip(replayed["pursuer_xy"], replayed["length"], strict=True))
+    out = tmp_path / "report.md"
+    result = cli("--db", db, "report", "--runs", "a", "--out", out)
+    assert result.exit_code == 0, result.output
+    figure = tmp_path / "report_files" / "trajectories.png"
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "report_files/trajectories.png" in out.read_text()

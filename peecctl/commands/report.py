@@ -37,6 +37,7 @@ def report(
     as_json: JsonFlag = False,
 ) -> None:
     """Write a markdown report of the runs: Table 1, tests against the reference, a summary, figures."""
+    from peecctl.core.evaluation import replay_trajectories
     from peecctl.core.report import (
         build_report,
         check_output,
@@ -53,8 +54,7 @@ def report(
     store = open_store(ctx, db)
     run_ids = select_runs(store, experiment=experiment, runs=refs)
     result = build_report(store, run_ids, reference=reference, eval_set=eval_set)
-    # Trajectories need a replay of the episodes with the run's policies (evaluation), not the store.
-    files = write_report(result, out, trajectories=None)
+    files = write_report(result, out, trajectories=lambda run_id, episodes: replay_trajectories(store, run_id, episodes))
     if as_json:
         print_json(report_json(result, files))
     else:

@@ -11,7 +11,6 @@ which seeds and overrides produced it, so re-running the same evaluation replace
 from __future__ import annotations
 
 import hashlib
-import math
 
 import numpy as np
 import pandas as pd
@@ -87,6 +86,18 @@ def evaluate(run_config: PEECConfig, policy_state: dict, *, episodes: int | None
     return evaluation_set_id(episodes, eval_seed, run_config, config), records
 
 
+@torch.no_grad()
+def replay_positions(run_config: PEECConfig, policy_state: dict, episodes: pd.DataFrame, device="cpu",
+                     query_rule=None) -> pd.DataFrame:
+    """Play stored episodes again (their seeds, with r_sh and rho pinned to the recorded
+    values) with the policies that produced them, keeping every position: the policies are
+    deterministic, so each replay is its stored episode step by step."""
+    players = load_players(run_config, policy_state, device, query_rule)
+    pins = {"speed_ratio": episodes["speed_ratio"].to_numpy(), "shooting_radius": episodes["shooting_radius"].to_numpy()}
+    return play_episodes(run_config, episodes["seed"].to_numpy(), players["pursuer"], players["evader"],
+                         deterministic=True, pins=pins, positions=True)
+
+
 def choose_checkpoint(checkpoints: pd.DataFrame, curve: pd.DataFrame, which: str) -> int:
     """The step (training episodes) of the policy checkpoint named by ``which``.
 
@@ -114,15 +125,18 @@ def choose_checkpoint(checkpoints: pd.DataFrame, curve: pd.DataFrame, which: str
     return step
 
 
-def summary(records: pd.DataFrame) -> dict[str, float]:
-    """Outcome shares, mean length and queries of evaluation records (for the command's table)."""
-    outcome = records["outcome"]
-    return {
-        "episodes": int(len(records)),
-        "P_win": float((outcome == "capture").mean()),
-        "P_shot": float((outcome == "shot").mean()),
-        "P_timeout": float((outcome == "timeout").mean()),
-        "T_len": float(records["length"].mean()),
-        "queries": float(records["queries"].mean()),
-        "pursuer_payoff": float(records["pursuer_payoff"].mean()),
-    } if len(records) else {"episodes": 0, "P_win": math.nan}
+def replay_trajectories(store, run_id: str, episodes: pd.DataFrame) -> list:
+    """The report's example trajectories: ``episodes`` (stored records of ``run_id``) replayed
+    with the run's latest policies. Episodes of a ``+checkpoint=N`` evaluation set replay with that checkpoint."""
+    from peecctl.core.report import Trajectory
+    from peecctl.core.serialization import unpack
+    from peecctl.core.store.checkpoints import load_checkpoint
+
+    config = from_dict(store.run(run_id)["config"])
+    eval_set = str(episodes["eval_set"].iloc[0]) if "eval_set" in episodes and len(episodes) else ""
+    step = int(eval_set.rsplit("+checkpoint=", 1)[1]) if "+checkpoint=" in eval_set else None
+    state = unpack(load_checkpoint(store, run_id, step=step))
+    played = replay_positions(config, state, episodes.reset_index(drop=True))
+    return [Trajectory(pursuer_xy=row["pursuer_xy"], evader_xy=row["evader_xy"],
+                       query_steps=[t + 1 for t in row["query_steps"]], outcome=row["outcome"], seed=int(row["seed"]))
+            for _, row in played.iterrows()]

@@ -91,7 +91,7 @@ def step_players(game: PEECGame, mediator: Mediator, pursuer: Player, evader: Pl
 
 
 def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *, deterministic: bool = True,
-                  pins: dict | None = None, series: bool = False) -> pd.DataFrame:
+                  pins: dict | None = None, series: bool = False, positions: bool = False) -> pd.DataFrame:
     """Play one episode per seed, all in one batch, until every episode has ended.
 
     ``pins`` (keyword arguments of :meth:`PEECGame.reset`) fix parameters for every episode.
@@ -101,7 +101,9 @@ def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *,
     (undiscounted sums), steering_cost_pursuer/evader (per-step means); with ``series`` also
     sigma_pursuer / sigma_evader (the sigma in metres each player saw in its internal state at
     steps 1..T_f, 0 just after an observation, NaN for a player without opponent model) and,
-    in ``extra``, the pursuer's per-step estimate error (m) and t - t0 (steps).
+    in ``extra``, the pursuer's per-step estimate error (m) and t - t0 (steps). With
+    ``positions`` also pursuer_xy / evader_xy: (T_f + 1, 2) positions in metres, row 0 the
+    start (for figures; the store does not keep them).
     """
     seeds = np.asarray(seeds, dtype=np.int64)
     n = len(seeds)
@@ -117,6 +119,7 @@ def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *,
     query_steps: list[np.ndarray] = []      # per step: (B,) bool
     query_distance: list[np.ndarray] = []   # per step: (B,) m
     sigmas_p, sigmas_e, errors, elapsed = [], [], [], []
+    path_p, path_e = [game.pursuer_xy], [game.evader_xy]  # per step: (B, 2)
     while not game.done.all():
         t_before = game.step_count.copy()
         step = step_players(game, mediator, pursuer, evader, obs_p, obs_e, deterministic)
@@ -134,6 +137,9 @@ def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *,
             guess = truth if step.pursuer_estimate is None else step.pursuer_estimate.position
             errors.append(np.linalg.norm(np.asarray(guess) - truth, axis=1))
             elapsed.append(t_before + 1 - mediator.t0)
+        if positions:
+            path_p.append(game.pursuer_xy)
+            path_e.append(game.evader_xy)
         obs_p, obs_e = step.next_obs_pursuer, step.next_obs_evader
     length = game.step_count.copy()
     asked = np.array(query_steps)           # (steps, B), -1 where no query
@@ -158,6 +164,10 @@ def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *,
         rows["sigma_evader"] = [se[: length[i], i].astype(np.float32) for i in range(n)]
         rows["extra"] = [{"estimate_error_pursuer": np.round(err[: length[i], i], 3).tolist(),
                           "elapsed": el[: length[i], i].tolist()} for i in range(n)]
+    if positions:
+        pp, pe = np.array(path_p), np.array(path_e)  # (steps + 1, B, 2)
+        rows["pursuer_xy"] = [pp[: length[i] + 1, i] for i in range(n)]
+        rows["evader_xy"] = [pe[: length[i] + 1, i] for i in range(n)]
     return pd.DataFrame(rows)
 
 
