@@ -45,6 +45,21 @@ def reset_lanes(hidden: Hidden, mask: torch.Tensor) -> Hidden:
     return hidden[0] * keep, hidden[1] * keep
 
 
+def reset_memory(hidden: Hidden, mask, fresh, device) -> Hidden:
+    """``hidden`` with the lanes in ``mask`` (B,) bool zeroed (they start new episodes).
+
+    A mask of another batch size that resets every lane gives ``fresh(B)``: a new memory of
+    that size (validation and evaluation act on batches of their own).
+    """
+    mask = torch.as_tensor(np.asarray(mask, bool), device=device)
+    lanes = hidden[0].shape[1]
+    if mask.shape[0] != lanes:
+        if not bool(mask.all()):
+            raise ValueError(f"reset_hidden got {mask.shape[0]} lanes, the memory holds {lanes}")
+        return fresh(mask.shape[0])
+    return reset_lanes(hidden, mask)
+
+
 def select_lanes(hidden: Hidden, index) -> Hidden:
     """The state of the lanes ``index`` (an index or bool mask over B)."""
     return hidden[0][:, index], hidden[1][:, index]

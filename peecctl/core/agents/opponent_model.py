@@ -65,6 +65,7 @@ from peecctl.core.agents.networks import (
     build_seeded,
     learner_seeds,
     reset_lanes,
+    reset_memory,
     select_lanes,
 )
 from peecctl.core.agents.replay import EpisodeSequences, split_into_sequences
@@ -171,13 +172,7 @@ class OpponentModel:
 
         A mask of another batch size that resets every lane gives a fresh memory of that size.
         """
-        mask = torch.as_tensor(np.asarray(mask, bool), device=self.device)
-        if mask.shape[0] != self.hidden[0].shape[1]:
-            if not bool(mask.all()):
-                raise ValueError(f"reset_hidden got {mask.shape[0]} lanes, the memory holds {self.hidden[0].shape[1]}")
-            self.hidden = self.net.initial_state(mask.shape[0], self.device)
-            return
-        self.hidden = reset_lanes(self.hidden, mask)
+        self.hidden = reset_memory(self.hidden, mask, lambda b: self.net.initial_state(b, self.device), self.device)
 
     def acting_state(self) -> dict:
         """A copy of what predicting changes (memory, the pending step), for :meth:`restore_acting_state`."""

@@ -56,6 +56,7 @@ from peecctl.core.agents.networks import (
     build_seeded,
     learner_seeds,
     reset_lanes,
+    reset_memory,
     select_lanes,
 )
 from peecctl.core.agents.replay import EpisodeSequences, split_into_sequences
@@ -205,13 +206,11 @@ class RecurrentPPO:
 
     def reset_hidden(self, mask) -> None:
         """Zero the acting memory of the lanes in ``mask`` (B,) bool: they start a new episode."""
-        mask = torch.as_tensor(np.asarray(mask, bool), device=self.device)
-        if mask.shape[0] != self.hidden[0][0].shape[1]:
-            if not bool(mask.all()):
-                raise ValueError(f"reset_hidden got {mask.shape[0]} lanes, the memory holds {self.hidden[0][0].shape[1]}")
-            self.hidden = self._zero_hidden(mask.shape[0])
-            return
-        self.hidden = (reset_lanes(self.hidden[0], mask), reset_lanes(self.hidden[1], mask))
+        policy, value = self.hidden
+        self.hidden = (
+            reset_memory(policy, mask, lambda b: self.policy.initial_state(b, self.device), self.device),
+            reset_memory(value, mask, lambda b: self.value_net.initial_state(b, self.device), self.device),
+        )
 
     def acting_state(self) -> dict:
         """A copy of what acting changes (memory, rng), for :meth:`restore_acting_state`."""

@@ -39,7 +39,7 @@ from peecctl.core.agents.networks import (
     autocast,
     build_seeded,
     learner_seeds,
-    reset_lanes,
+    reset_memory,
 )
 from peecctl.core.agents.replay import SequenceBatch, SequenceReplay
 from peecctl.core.config import AgentConfig
@@ -94,13 +94,7 @@ class RecurrentTD3:
 
     def reset_hidden(self, mask) -> None:
         """Zero the acting memory of the lanes in ``mask`` (B,) bool: they start a new episode."""
-        mask = torch.as_tensor(np.asarray(mask, bool), device=self.device)
-        if mask.shape[0] != self.hidden[0].shape[1]:
-            if not bool(mask.all()):
-                raise ValueError(f"reset_hidden got {mask.shape[0]} lanes, the memory holds {self.hidden[0].shape[1]}")
-            self.hidden = self.actor.initial_state(mask.shape[0], self.device)
-            return
-        self.hidden = reset_lanes(self.hidden, mask)
+        self.hidden = reset_memory(self.hidden, mask, lambda b: self.actor.initial_state(b, self.device), self.device)
 
     def acting_state(self) -> dict:
         """A copy of what acting changes (memory, rng), for :meth:`restore_acting_state`."""
