@@ -54,7 +54,11 @@ def report(
     store = open_store(ctx, db)
     run_ids = select_runs(store, experiment=experiment, runs=refs)
     result = build_report(store, run_ids, reference=reference, eval_set=eval_set)
-    files = write_report(result, out, trajectories=lambda run_id, episodes: replay_trajectories(store, run_id, episodes))
+    # Trajectories replay the reference's stored episodes with its policies: only a trained run has them.
+    replay = None
+    if len(store.artifacts(result.reference.run_id, kind="checkpoint")["step"].dropna()):
+        replay = lambda run_id, episodes: replay_trajectories(store, run_id, episodes)  # noqa: E731
+    files = write_report(result, out, trajectories=replay)
     if as_json:
         print_json(report_json(result, files))
     else:
