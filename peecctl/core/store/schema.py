@@ -90,9 +90,13 @@ def schema_state(engine: Engine, url: str) -> SchemaState:
     path = sqlite_path(url)
     if path is not None and not path.exists():
         return SchemaState(url, None, head_revision(), "missing")
-    try:
+    def read():
         with engine.connect() as conn:
-            revision, has_tables = _current_revision(conn)
+            return _current_revision(conn)
+
+    try:
+        # another process may be creating the schema right now: wait for its lock like a writer
+        revision, has_tables = retry_on_locked(read)
     except DatabaseError as exc:  # OperationalError, or 'file is not a database'
         raise connection_error(url, exc) from None
     head = head_revision()
