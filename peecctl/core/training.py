@@ -315,7 +315,7 @@ class CoTraining:
             "mediator": {k: getattr(m, k).copy() for k in _MEDIATOR_ARRAYS},
             "counters": {"episodes_started": self.episodes_started, "episodes_done": self.episodes_done,
                          "transitions": self.transitions, "validations": self.validations,
-                         "train_seconds": self.train_seconds},
+                         "train_seconds": self.train_seconds, "phase_seconds": dict(self.phase_seconds)},
             "since_validation": {"losses": {k: list(v) for k, v in self.losses.items()},
                                  "finished": [list(f) for f in self.finished]},
             "lanes": {"payoff": self.payoff.copy(), "queries": self.queries.copy(),
@@ -336,6 +336,7 @@ class CoTraining:
         self.episodes_started, self.episodes_done = c["episodes_started"], c["episodes_done"]
         self.transitions, self.validations = c["transitions"], c["validations"]
         self.train_seconds = c["train_seconds"]
+        self.phase_seconds = defaultdict(float, c.get("phase_seconds", {}))
         self.losses = defaultdict(list, {k: list(v) for k, v in state["since_validation"]["losses"].items()})
         self.finished = [tuple(f) for f in state["since_validation"]["finished"]]
         lanes = state["lanes"]

@@ -116,10 +116,12 @@ class LearningPlayer:
 
     def state_dict(self) -> dict:
         return {**{name: m.state_dict() for name, m in self.modules.items()},
-                "starts": self.starts.copy(), "transitions": self.transitions}
+                "starts": self.starts.copy(), "transitions": self.transitions,
+                "update_seconds": dict(self.update_seconds)}
 
     def load_state_dict(self, state: dict) -> None:
         for name, module in self.modules.items():
             module.load_state_dict(state[name])
         self.starts = np.asarray(state["starts"], dtype=bool).copy()
         self.transitions = int(state["transitions"])
+        self.update_seconds = defaultdict(float, state.get("update_seconds", {}))
