@@ -198,3 +198,15 @@ def test_value_peeks_without_moving_the_memory_and_the_checkpoint_round_trips():
     np.testing.assert_array_equal(q1, q2)
     np.testing.assert_array_equal(logp1, logp2)
     np.testing.assert_allclose(v1, v, rtol=1e-6)  # act's value equals the peek from the same memory
+
+
+def test_decide_is_the_deterministic_act_without_the_value_net():
+    rng = np.random.default_rng(3)
+    acting = RecurrentPPO(OBS_DIM, small_config(), seed=0, lanes=16)
+    deciding = RecurrentPPO(OBS_DIM, small_config(), seed=0, lanes=16)
+    value_memory = [h.clone() for h in deciding.hidden[1]]
+    for _ in range(12):
+        obs = rng.normal(size=(16, OBS_DIM))
+        q, _, _ = acting.act(obs, deterministic=True)
+        np.testing.assert_array_equal(deciding.decide(obs), q)
+    assert all(torch.equal(a, b) for a, b in zip(value_memory, deciding.hidden[1], strict=True))

@@ -239,6 +239,15 @@ class RecurrentPPO:
         return q.cpu().numpy().astype(np.int64), logp.cpu().numpy(), value[0, :, 0].cpu().numpy()
 
     @torch.no_grad()
+    def decide(self, obs) -> np.ndarray:
+        """The deterministic query q = [P(q = 1) > 1/2] (B,) int64 from the policy alone, for
+        evaluation: the value net is not run and its memory does not advance."""
+        x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)[None]
+        logits, policy_hidden = self.policy(x, self.hidden[0])
+        self.hidden = (policy_hidden, self.hidden[1])
+        return (logits[0, :, 0] > 0).cpu().numpy().astype(np.int64)
+
+    @torch.no_grad()
     def value(self, obs) -> np.ndarray:
         """V(obs) (B,) one step on from the current memory, which stays as it was."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)[None]

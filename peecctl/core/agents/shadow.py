@@ -66,7 +66,9 @@ class ShadowPlayer(LearningPlayer):
             return steer
         if self.query is None:
             return steer, np.asarray(self.query_rule(obs), dtype=np.int64)
-        query, logp, value = self.query.act(obs, deterministic=not explore)
+        if not explore:  # validation and evaluation: the policy alone, no value net
+            return steer, self.query.decide(obs)
+        query, logp, value = self.query.act(obs, deterministic=False)
         self._last_query = (query, logp, value)
         return steer, query
 
