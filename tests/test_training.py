@@ -89,3 +89,38 @@ def test_an_exploding_loss_stops_the_run_naming_the_network(tiny_config):
     with pytest.raises(TrainingDiverged, match=r"the (pursuer|evader)'s (navigation|query|opponent_model) \w*loss"):
         trainer.run(MemorySink())
     assert np.isfinite(trainer.transitions)
+
+
+def test_a_policy_checkpoint_holds_only_the_acting_networks_and_acts_as_the_trained_players(tiny_config):
+    from peecctl.core.evaluation import load_players
+
+    config = tiny_config(episodes=8)
+    trainer = CoTraining(config)
+    trainer.run(MemorySink())
+    policy = unpack(pack(trainer.policy_state_dict()))
+    assert set(policy["players"]["pursuer"]) == {"navigation", "query", "opponent_model"}
+    assert set(policy["players"]["pursuer"]["navigation"]) == {"actor"}
+    assert set(policy["players"]["evader"]) == {"navigation", "opponent_model"}
+    size = lambda state: sum(t.numel() for t in _tensors(state))  # noqa: E731
+    assert size(policy) * 3 < size(trainer.state_dict()["players"])
+    players = load_players(config, policy)
+    obs = np.random.default_rng(0).random((5, 18)).astype(np.float32)
+    with trainer.pursuer.separate_memory():
+        trainer.pursuer.begin(5)
+        players["pursuer"].begin(5)
+        for _ in range(3):
+            expected = trainer.pursuer.act(obs, deterministic=True)
+            got = players["pursuer"].act(obs, deterministic=True)
+            np.testing.assert_array_equal(expected[0], got[0])
+            np.testing.assert_array_equal(expected[1], got[1])
+
+
+def _tensors(obj):
+    if isinstance(obj, torch.Tensor):
+        yield obj
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            yield from _tensors(v)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            yield from _tensors(v)

@@ -65,8 +65,8 @@ def load_players(run_config: PEECConfig, policy_state: dict, device="cpu", query
     players = {}
     for role in ("pursuer", "evader"):
         player = ShadowPlayer(role, run_config, device, seed=0, lanes=1,
-                              query_rule=query_rule if role == "pursuer" else None)
-        player.load_state_dict(policy_state["players"][role])
+                              query_rule=query_rule if role == "pursuer" else None, learning=False)
+        player.load_policy_state_dict(policy_state["players"][role])
         players[role] = player
     return players
 

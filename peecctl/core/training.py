@@ -300,9 +300,9 @@ class CoTraining:
     # -- checkpoints ------------------------------------------------------------------------------
 
     def policy_state_dict(self) -> dict:
-        """What evaluation needs: every player's modules (weights, and the rest of their state)."""
+        """What evaluation needs: the weights of every player's acting networks."""
         return {"version": STATE_VERSION, "episodes": self.episodes_done,
-                "players": {role: p.state_dict(with_experience=False) for role, p in self.players.items()}}
+                "players": {role: p.policy_state_dict() for role, p in self.players.items()}}
 
     def state_dict(self) -> dict:
         """Everything that continues this run exactly: learners with their replays and rollouts,

@@ -22,6 +22,9 @@ from peecctl.core.mediator import OpponentEstimate
 
 PLAYERS = ("pursuer", "evader")
 
+#: The networks each module acts with, by module name: all that a policy checkpoint keeps.
+ACTING_NETWORKS = {"navigation": ("actor",), "query": ("policy",), "opponent_model": ("net",)}
+
 
 class LearningPlayer:
     """Base of the learned players. Subclasses set :attr:`modules` and implement ``act``,
@@ -118,6 +121,18 @@ class LearningPlayer:
         return {**{name: m.state_dict() for name, m in self.modules.items()},
                 "starts": self.starts.copy(), "transitions": self.transitions,
                 "update_seconds": dict(self.update_seconds)}
+
+    def policy_state_dict(self) -> dict:
+        """The acting networks' weights only (a policy checkpoint: what evaluation needs)."""
+        return {name: {net: getattr(module, net).state_dict() for net in ACTING_NETWORKS[name]}
+                for name, module in self.modules.items()}
+
+    def load_policy_state_dict(self, state: dict) -> None:
+        """Load the acting networks from :meth:`policy_state_dict` (or from a full state, which
+        holds them under the same keys)."""
+        for name, module in self.modules.items():
+            for net in ACTING_NETWORKS[name]:
+                getattr(module, net).load_state_dict(state[name][net])
 
     def load_state_dict(self, state: dict) -> None:
         for name, module in self.modules.items():
