@@ -209,6 +209,19 @@ class PEECGame:
         dx, dy = self.x[EVADER] - self.x[PURSUER], self.y[EVADER] - self.y[PURSUER]
         return np.sqrt(dx * dx + dy * dy)
 
+    # -- checkpoints ------------------------------------------------------------------------
+
+    #: Everything that changes while episodes run (the configs are the run's).
+    STATE_ARRAYS = ("x", "y", "psi", "cos_psi", "sin_psi", "speed", "speed_ratio", "shooting_radius",
+                    "step_count", "outcome", "seeds", "keys")
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name).copy() for name in self.STATE_ARRAYS}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in self.STATE_ARRAYS:
+            setattr(self, name, np.array(state[name]))
+
     # -- reset -----------------------------------------------------------------------------
 
     def reset(

@@ -87,6 +87,15 @@ class Mediator:
         self.t0[idx] = self.game.step_count[idx]
         self.observed_now[idx] = True
 
+    STATE_ARRAYS = ("last_evader_state", "last_pursuer_state", "t0", "observed_now")
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name).copy() for name in self.STATE_ARRAYS}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in self.STATE_ARRAYS:
+            setattr(self, name, np.array(state[name]))
+
     def update(self, info: StepInfo) -> None:
         """Record what the step revealed: a survived query shows both players the full state."""
         seen = info.observed

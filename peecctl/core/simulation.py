@@ -6,6 +6,7 @@ import pandas as pd
 
 from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
 from peecctl.core.config import PEECConfig
+from peecctl.core.metrics import compute_metrics
 from peecctl.core.rollout import ScriptedPlayer, play_episodes
 from peecctl.core.seeding import SIMULATION, episode_seeds
 
@@ -19,13 +20,11 @@ def simulate(config: PEECConfig, episodes: int, seed: int, query_every: int) -> 
 
 
 def outcome_summary(episodes: pd.DataFrame) -> dict:
-    """P_win, P_shot, P_timeout, mean length and mean query count of a set of episodes."""
-    outcome = episodes["outcome"]
+    """P_win, P_shot, P_timeout (as ``metrics.compute_metrics``), mean length and queries."""
+    metrics = compute_metrics(episodes)
     return {
         "episodes": int(len(episodes)),
-        "P_win": float((outcome == "capture").mean()),
-        "P_shot": float((outcome == "shot").mean()),
-        "P_timeout": float((outcome == "timeout").mean()),
+        **{name: metrics[name].value for name in ("P_win", "P_shot", "P_timeout")},
         "mean_length": float(episodes["length"].mean()),
         "mean_queries": float(episodes["queries"].mean()),
     }

@@ -41,6 +41,7 @@ from peecctl.core.config import PEECConfig
 from peecctl.core.errors import PeecError
 from peecctl.core.game import CAPTURE, SHOT, TIMEOUT, PEECGame
 from peecctl.core.mediator import Mediator
+from peecctl.core.metrics import compute_metrics
 from peecctl.core.rollout import play_episodes, step_players
 from peecctl.core.seeding import TRAINING, VALIDATION, episode_seeds
 
@@ -83,22 +84,14 @@ class MemorySink:
         return [r["value"] for r in self.rows if r["key"] == key]
 
 
-def validation_summary(records) -> dict[str, float]:
-    """The validation metrics of a set of episode records (SPEC section 6's definitions)."""
-    outcome = records["outcome"]
-    queries = records["queries"].to_numpy()
-    gaps = [np.diff(s).mean() for s in records["query_steps"] if len(s) >= 2]
-    return {
-        "P_win": float((outcome == "capture").mean()),
-        "P_shot": float((outcome == "shot").mean()),
-        "P_timeout": float((outcome == "timeout").mean()),
-        "C_ratio": float((queries / records["length"].to_numpy()).mean()),
-        "C_gap": float(np.mean(gaps)) if gaps else math.nan,
-        "T_len": float(records["length"].mean()),
-        "queries": float(queries.mean()),
-        "pursuer_payoff": float(records["pursuer_payoff"].mean()),
-        "evader_payoff": float(records["evader_payoff"].mean()),
-    }
+def validation_summary(records, width: float) -> dict[str, float]:
+    """The validation metrics of a set of episode records: SPEC section 6's definitions from
+    :func:`metrics.compute_metrics` (NaN where undefined), plus the mean queries and payoffs."""
+    metrics = compute_metrics(records, width=width)
+    summary = {name: metrics[name].value for name in ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "T_len")}
+    for column, key in (("queries", "queries"), ("pursuer_payoff", "pursuer_payoff"), ("evader_payoff", "evader_payoff")):
+        summary[key] = float(records[column].mean())
+    return summary
 
 
 class CoTraining:
@@ -240,7 +233,7 @@ class CoTraining:
         self.phase_seconds["validation"] += time.perf_counter() - tic
         self.validations += count
         return [{"key": f"validation/{k}", "step": self.transitions, "episode": self.episodes_done, "value": v}
-                for k, v in validation_summary(records).items()]
+                for k, v in validation_summary(records, self.config.game.width).items()]
 
     def validate_untrained(self, sink: Sink) -> None:
         """Validate the untrained policies (episode 0), so every curve starts where learning did."""
@@ -307,12 +300,11 @@ class CoTraining:
     def state_dict(self) -> dict:
         """Everything that continues this run exactly: learners with their replays and rollouts,
         the game, the Mediator, the counters."""
-        g, m = self.game, self.mediator
         return {
             "version": STATE_VERSION, "episodes": self.episodes_done,
             "players": {role: p.state_dict(with_experience=True) for role, p in self.players.items()},
-            "game": {k: getattr(g, k).copy() for k in _GAME_ARRAYS},
-            "mediator": {k: getattr(m, k).copy() for k in _MEDIATOR_ARRAYS},
+            "game": self.game.state_dict(),
+            "mediator": self.mediator.state_dict(),
             "counters": {"episodes_started": self.episodes_started, "episodes_done": self.episodes_done,
                          "transitions": self.transitions, "validations": self.validations,
                          "train_seconds": self.train_seconds, "phase_seconds": dict(self.phase_seconds)},
@@ -328,10 +320,8 @@ class CoTraining:
             raise PeecError(f"checkpoint state version {state.get('version')} is not {STATE_VERSION}")
         for role, player in self.players.items():
             player.load_state_dict(state["players"][role])
-        for k in _GAME_ARRAYS:
-            setattr(self.game, k, np.array(state["game"][k]))
-        for k in _MEDIATOR_ARRAYS:
-            setattr(self.mediator, k, np.array(state["mediator"][k]))
+        self.game.load_state_dict(state["game"])
+        self.mediator.load_state_dict(state["mediator"])
         c = state["counters"]
         self.episodes_started, self.episodes_done = c["episodes_started"], c["episodes_done"]
         self.transitions, self.validations = c["transitions"], c["validations"]
@@ -344,7 +334,3 @@ class CoTraining:
         self.episode_starts = np.array(lanes["episode_starts"])
         self.obs = (np.array(lanes["obs_pursuer"]), np.array(lanes["obs_evader"]))
 
-
-_GAME_ARRAYS = ("x", "y", "psi", "cos_psi", "sin_psi", "speed", "speed_ratio", "shooting_radius",
-                "step_count", "outcome", "seeds", "keys")
-_MEDIATOR_ARRAYS = ("last_evader_state", "last_pursuer_state", "t0", "observed_now")
