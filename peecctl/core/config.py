@@ -135,6 +135,48 @@ class OpponentModelConfig:
 
 
 @dataclass
+class MultiHeadPPOConfig:
+    """MultiHead PPO baseline (pursuer): one recurrent actor, a Bernoulli query head and a
+    tanh-squashed Gaussian steering head, one critic. PPO's shared values (clip, GAE lambda,
+    rollout, epochs, minibatches, coefficients) are ``agents.<player>.ppo``'s."""
+
+    ratio: str = _field(
+        "joint",
+        "how the heads' log-probabilities enter PPO's ratio: joint (log p(q) + log p(u), one clipped loss) "
+        "or separate (one clipped loss per head, summed)",
+        choices=("joint", "separate"),
+    )
+    log_std_init: float = _field(-0.5, "initial log standard deviation of the steering head (state-independent)")
+
+
+@dataclass
+class PDQNConfig:
+    """P-DQN baseline (pursuer): Q(history, k, u_k) over k in {no query, query}, each with a
+    steering parameter u_k in [-1, 1]. Replay, sequences, warm-up, update schedule and target
+    rate are ``agents.<player>.td3``'s."""
+
+    epsilon_start: float = _field(1.0, "epsilon-greedy probability of a random discrete action at the start", ge=0, le=1)
+    epsilon_end: float = _field(0.05, "epsilon after the decay", ge=0, le=1)
+    epsilon_decay_steps: int = _field(200_000, "transitions (all lanes) over which epsilon falls linearly", ge=1)
+    parameter_noise: float = _field(0.1, "Gaussian noise std on the steering parameters while exploring", ge=0)
+
+
+@dataclass
+class HyARConfig:
+    """HyAR baseline (pursuer): an embedding per discrete action and a conditional VAE whose
+    latent encodes the steering parameter; TD3 acts in the latent space. Replay, sequences,
+    warm-up and update schedule are ``agents.<player>.td3``'s."""
+
+    embedding_dim: int = _field(4, "width of the discrete-action embedding table", ge=1)
+    latent_dim: int = _field(4, "width of the VAE latent that encodes the steering parameter", ge=1)
+    vae_hidden_dim: int = _field(64, "hidden width of the VAE's encoder and decoder", ge=1)
+    vae_pretrain_updates: int = _field(2_000, "VAE updates on the warm-up experience before TD3 starts", ge=0)
+    vae_update_every: int = _field(10, "TD3 updates per VAE update after the pre-training", ge=1)
+    kl_weight: float = _field(0.5, "weight of the VAE's KL term", ge=0)
+    dynamics_weight: float = _field(1.0, "weight of the VAE's next-state prediction term (HyAR's dynamics predictive loss)", ge=0)
+
+
+@dataclass
 class AgentConfig:
     """One player's learners. The evader has no query module, so it ignores ``ppo``."""
 
@@ -160,6 +202,9 @@ class AgentConfig:
     td3: TD3Config = _section(TD3Config, "TD3 navigation")
     ppo: PPOConfig = _section(PPOConfig, "PPO query decision (pursuer only)")
     opponent_model: OpponentModelConfig = _section(OpponentModelConfig, "opponent model")
+    mhppo: MultiHeadPPOConfig = _section(MultiHeadPPOConfig, "MultiHead PPO baseline (pursuer, method mhppo)")
+    pdqn: PDQNConfig = _section(PDQNConfig, "P-DQN baseline (pursuer, method pdqn)")
+    hyar: HyARConfig = _section(HyARConfig, "HyAR baseline (pursuer, method hyar)")
 
 
 @dataclass
@@ -195,6 +240,18 @@ class EvaluationConfig:
     )
 
 
+#: Every pursuer ``peecctl train`` can train (SPEC section 5); the evader is always SHADOW's.
+METHOD_NAMES = ("shadow", "no-comm", "random-comm", "periodic", "mhppo", "pdqn", "hyar")
+
+
+@dataclass
+class MethodConfig:
+    """Which pursuer is trained (the evader is always a SHADOW evader co-trained with it)."""
+
+    name: str = _field("shadow", "the pursuer's method", choices=METHOD_NAMES)
+    k: int = _field(30, "k of method periodic: the pursuer queries on steps k, 2k, 3k, ...", ge=1)
+
+
 @dataclass
 class PEECConfig:
     """The whole configuration tree."""
@@ -204,6 +261,7 @@ class PEECConfig:
     agents: AgentsConfig = _section(AgentsConfig, "learners")
     training: TrainingConfig = _section(TrainingConfig, "training")
     evaluation: EvaluationConfig = _section(EvaluationConfig, "evaluation")
+    method: MethodConfig = _section(MethodConfig, "the pursuer's method")
 
 
 # ---------------------------------------------------------------------------------------------

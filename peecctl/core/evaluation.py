@@ -16,9 +16,10 @@ import numpy as np
 import pandas as pd
 import torch
 
-from peecctl.core.agents.shadow import ShadowPlayer
+from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.config import PEECConfig, flatten, from_dict, parse_override
 from peecctl.core.errors import UsageError
+from peecctl.core.methods import build_players
 from peecctl.core.rollout import play_episodes
 from peecctl.core.seeding import EVALUATION, episode_seeds
 
@@ -60,39 +61,36 @@ def evaluation_seeds(eval_seed: int, episodes: int) -> np.ndarray:
     return episode_seeds(eval_seed, episodes, EVALUATION)
 
 
-def load_players(run_config: PEECConfig, policy_state: dict, device="cpu", query_rule=None) -> dict[str, ShadowPlayer]:
-    """The run's pursuer and evader, with the weights and state of a policy checkpoint."""
-    players = {}
-    for role in ("pursuer", "evader"):
-        player = ShadowPlayer(role, run_config, device, seed=0, lanes=1,
-                              query_rule=query_rule if role == "pursuer" else None, learning=False)
+def load_players(run_config: PEECConfig, policy_state: dict, device="cpu") -> dict[str, LearningPlayer]:
+    """The run's pursuer (of its method) and evader, with the weights of a policy checkpoint.
+    A random-communication pursuer draws its queries from the same fixed seed every time."""
+    players = build_players(run_config, device, seed=0, lanes=1, learning=False)
+    for role, player in players.items():
         player.load_policy_state_dict(policy_state["players"][role])
-        players[role] = player
     return players
 
 
 @torch.no_grad()
 def evaluate(run_config: PEECConfig, policy_state: dict, *, episodes: int | None = None,
-             eval_seed: int | None = None, overrides=(), device="cpu", query_rule=None) -> tuple[str, pd.DataFrame]:
+             eval_seed: int | None = None, overrides=(), device="cpu") -> tuple[str, pd.DataFrame]:
     """Play the held-out set with a run's policies; returns (eval set id, one record per episode)."""
     episodes = run_config.evaluation.episodes if episodes is None else episodes
     eval_seed = run_config.evaluation.seed if eval_seed is None else eval_seed
     if episodes < 1:
         raise UsageError("--episodes must be at least 1")
     config = evaluation_config(run_config, overrides)
-    players = load_players(run_config, policy_state, device, query_rule)
+    players = load_players(run_config, policy_state, device)
     seeds = evaluation_seeds(eval_seed, episodes)
     records = play_episodes(config, seeds, players["pursuer"], players["evader"], deterministic=True, series=True)
     return evaluation_set_id(episodes, eval_seed, run_config, config), records
 
 
 @torch.no_grad()
-def replay_positions(run_config: PEECConfig, policy_state: dict, episodes: pd.DataFrame, device="cpu",
-                     query_rule=None) -> pd.DataFrame:
+def replay_positions(run_config: PEECConfig, policy_state: dict, episodes: pd.DataFrame, device="cpu") -> pd.DataFrame:
     """Play stored episodes again (their seeds, with r_sh and rho pinned to the recorded
     values) with the policies that produced them, keeping every position: the policies are
     deterministic, so each replay is its stored episode step by step."""
-    players = load_players(run_config, policy_state, device, query_rule)
+    players = load_players(run_config, policy_state, device)
     pins = {"speed_ratio": episodes["speed_ratio"].to_numpy(), "shooting_radius": episodes["shooting_radius"].to_numpy()}
     return play_episodes(run_config, episodes["seed"].to_numpy(), players["pursuer"], players["evader"],
                          deterministic=True, pins=pins, positions=True)

@@ -27,7 +27,7 @@ def wrap_angle(psi):
     return psi - _TWO_PI * np.floor((psi + np.pi) * (1.0 / _TWO_PI))
 
 
-def _splitmix64(x: np.ndarray) -> np.ndarray:
+def splitmix64(x: np.ndarray) -> np.ndarray:
     """The splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
     with np.errstate(over="ignore"):
         x = x + _U64(0x9E3779B97F4A7C15)
@@ -50,7 +50,7 @@ def _scale(u, low, high):
 
 def episode_keys(seeds: np.ndarray) -> np.ndarray:
     """The key of each episode's random stream, from its episode seed."""
-    return _splitmix64(np.asarray(seeds).astype(_U64) ^ _U64(0x5EED5EED5EED5EED))
+    return splitmix64(np.asarray(seeds).astype(_U64) ^ _U64(0x5EED5EED5EED5EED))
 
 
 def episode_uniforms(keys: np.ndarray, counters) -> np.ndarray:
@@ -61,7 +61,7 @@ def episode_uniforms(keys: np.ndarray, counters) -> np.ndarray:
     batch draws in one vectorised hash and one episode seed replays one episode exactly,
     whatever the policies do with their own randomness.
     """
-    bits = _splitmix64(keys ^ _splitmix64(np.asarray(counters).astype(_U64)))
+    bits = splitmix64(keys ^ splitmix64(np.asarray(counters).astype(_U64)))
     return (bits >> _U64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 

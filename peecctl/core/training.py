@@ -35,12 +35,12 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from peecctl.core.agents.networks import learner_seeds
-from peecctl.core.agents.shadow import ShadowPlayer
+from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.config import PEECConfig
 from peecctl.core.errors import PeecError
 from peecctl.core.game import CAPTURE, SHOT, TIMEOUT, PEECGame
 from peecctl.core.mediator import Mediator
+from peecctl.core.methods import build_players
 from peecctl.core.metrics import compute_metrics
 from peecctl.core.rollout import play_episodes, step_players
 from peecctl.core.seeding import TRAINING, VALIDATION, episode_seeds
@@ -95,23 +95,18 @@ def validation_summary(records, width: float) -> dict[str, float]:
 
 
 class CoTraining:
-    """Co-training of a SHADOW pursuer and a SHADOW evader.
+    """Co-training of a pursuer (``config.method.name``: SHADOW or a baseline) and a SHADOW evader.
 
     Parameters: ``config`` the resolved config (its ``training`` section sets the budget and
-    protocol); ``device`` torch device for every network; ``query_rule`` a fixed query rule
-    for the pursuer in place of PPO (the baselines of issue 6).
+    protocol); ``device`` torch device for every network.
     """
 
-    def __init__(self, config: PEECConfig, device: str | torch.device = "cpu", query_rule=None):
+    def __init__(self, config: PEECConfig, device: str | torch.device = "cpu"):
         self.config = config
         tc = config.training
         self.device = torch.device(device)
         self.lanes = lanes = min(tc.parallel_episodes, tc.episodes)
-        pursuer_seed, evader_seed = learner_seeds(tc.seed, 2)
-        self.players = {
-            "pursuer": ShadowPlayer("pursuer", config, self.device, pursuer_seed, lanes, query_rule),
-            "evader": ShadowPlayer("evader", config, self.device, evader_seed, lanes),
-        }
+        self.players = build_players(config, self.device, tc.seed, lanes)
         for player in self.players.values():
             player.explore = True
         self.game = PEECGame(lanes, config.game, config.rewards)
@@ -136,11 +131,11 @@ class CoTraining:
     # -- episodes ---------------------------------------------------------------------------------
 
     @property
-    def pursuer(self) -> ShadowPlayer:
+    def pursuer(self) -> LearningPlayer:
         return self.players["pursuer"]
 
     @property
-    def evader(self) -> ShadowPlayer:
+    def evader(self) -> LearningPlayer:
         return self.players["evader"]
 
     @property

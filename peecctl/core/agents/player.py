@@ -35,6 +35,9 @@ class LearningPlayer:
     training episodes.
     """
 
+    #: module name -> the attribute names of the networks it acts with (a subclass adds its modules')
+    acting_networks: dict[str, tuple[str, ...]] = ACTING_NETWORKS
+
     def __init__(self, role: str, config: PEECConfig, device, opponent_model_seed: int, lanes: int):
         if role not in PLAYERS:
             raise ValueError(f"role must be one of {PLAYERS}, not {role!r}")
@@ -124,14 +127,14 @@ class LearningPlayer:
 
     def policy_state_dict(self) -> dict:
         """The acting networks' weights only (a policy checkpoint: what evaluation needs)."""
-        return {name: {net: getattr(module, net).state_dict() for net in ACTING_NETWORKS[name]}
+        return {name: {net: getattr(module, net).state_dict() for net in self.acting_networks[name]}
                 for name, module in self.modules.items()}
 
     def load_policy_state_dict(self, state: dict) -> None:
         """Load the acting networks from :meth:`policy_state_dict` (or from a full state, which
         holds them under the same keys)."""
         for name, module in self.modules.items():
-            for net in ACTING_NETWORKS[name]:
+            for net in self.acting_networks[name]:
                 getattr(module, net).load_state_dict(state[name][net])
 
     def load_state_dict(self, state: dict) -> None:

@@ -100,6 +100,8 @@ class ShadowPlayer(LearningPlayer):
     def state_dict(self, with_experience: bool = True) -> dict:
         """The modules' state; with ``with_experience`` also the replay and PPO's open rollout."""
         state = {**super().state_dict(), "td3_updates": self.td3_updates}
+        if self.query_rule is not None:
+            state["query_rule"] = self.query_rule.state_dict()
         if with_experience and self.replay is not None:
             state["replay"] = self.replay.state_dict()
             state["rollout"] = None if self.rollout is None else dict(vars(self.rollout))
@@ -108,6 +110,8 @@ class ShadowPlayer(LearningPlayer):
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self.td3_updates = int(state["td3_updates"])
+        if self.query_rule is not None and "query_rule" in state:
+            self.query_rule.load_state_dict(state["query_rule"])
         if "replay" in state and self.replay is not None:
             self.replay.load_state_dict(state["replay"])
         if state.get("rollout") is not None and self.rollout is not None:

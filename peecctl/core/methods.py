@@ -1,0 +1,77 @@
+"""The pursuers ``peecctl train`` can train (SPEC section 5), by ``method.name``.
+
+The evader is always a SHADOW evader co-trained with the pursuer. No, random and periodic
+communication are SHADOW pursuers whose PPO query module is replaced by a fixed rule
+(:mod:`peecctl.core.agents.rules`); MultiHead PPO, P-DQN and HyAR are learners of their own
+(:mod:`peecctl.core.agents.mhppo`, ``pdqn``, ``hyar``), each a
+:class:`peecctl.core.agents.player.LearningPlayer`.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+from peecctl.core.agents.networks import learner_seeds
+from peecctl.core.agents.player import LearningPlayer
+from peecctl.core.agents.rules import NoCommunication, PeriodicCommunication, RandomCommunication
+from peecctl.core.agents.shadow import ShadowPlayer
+from peecctl.core.config import METHOD_NAMES, PEECConfig
+
+#: The learned baselines' player classes, imported when used.
+LEARNED_BASELINES = {
+    "mhppo": "peecctl.core.agents.mhppo:MultiHeadPPOPlayer",
+    "pdqn": "peecctl.core.agents.pdqn:PDQNPlayer",
+    "hyar": "peecctl.core.agents.hyar:HyARPlayer",
+}
+
+#: The k of the paper's periodic baselines (Table 1).
+PERIODS = (5, 10, 20, 30, 40, 50)
+
+
+def query_rule(config: PEECConfig, seed: int):
+    """The fixed query rule of a heuristic method, or None (the method learns its queries)."""
+    name = config.method.name
+    if name == "no-comm":
+        return NoCommunication(config.game)
+    if name == "random-comm":
+        return RandomCommunication(config.game, seed)
+    if name == "periodic":
+        return PeriodicCommunication(config.game, config.method.k)
+    return None
+
+
+def build_pursuer(config: PEECConfig, device="cpu", seed: int = 0, lanes: int = 1,
+                  learning: bool = True) -> LearningPlayer:
+    """The pursuer of ``config.method.name``, seeded with ``seed``."""
+    name = config.method.name
+    if name in LEARNED_BASELINES:
+        module, cls = LEARNED_BASELINES[name].split(":")
+        return getattr(import_module(module), cls)("pursuer", config, device, seed=seed, lanes=lanes, learning=learning)
+    rule_seed = learner_seeds(seed, 4)[3]
+    return ShadowPlayer("pursuer", config, device, seed, lanes, query_rule=query_rule(config, rule_seed),
+                        learning=learning)
+
+
+def build_players(config: PEECConfig, device="cpu", seed: int = 0, lanes: int = 1,
+                  learning: bool = True) -> dict[str, LearningPlayer]:
+    """The pursuer of the config's method and its SHADOW evader (seeds derived from ``seed``)."""
+    pursuer_seed, evader_seed = learner_seeds(seed, 2)
+    return {"pursuer": build_pursuer(config, device, pursuer_seed, lanes, learning),
+            "evader": ShadowPlayer("evader", config, device, evader_seed, lanes, learning=learning)}
+
+
+def method_label(config: PEECConfig) -> str:
+    """``shadow``, ``periodic k=40``, ...: how a run's method is shown."""
+    name = config.method.name
+    return f"periodic k={config.method.k}" if name == "periodic" else name
+
+
+def table_methods() -> list[dict]:
+    """The paper's Table 1 rows: every method, periodic once per k, as config overrides."""
+    rows = []
+    for name in METHOD_NAMES:
+        if name == "periodic":
+            rows += [{"method": {"name": name, "k": k}} for k in PERIODS]
+        else:
+            rows.append({"method": {"name": name}})
+    return rows
