@@ -50,7 +50,12 @@ def test_train_json_and_errors(cli, tmp_path):
     assert summary["status"] == "FINISHED" and summary["episodes"] == 8
     assert summary["P_win"] + summary["P_shot"] + summary["P_timeout"] == pytest.approx(1.0)
     for args, message in [
-        (["train", "hyar"], "unknown method 'hyar'"),
+        (["train", "hyarr"], "unknown method 'hyarr'"),
+        (["train", "shadow", "--k", "5"], "--k is the period of method periodic"),
+        (["train", "periodic", "--k", "0"], "--k must be at least 1"),
+        (["train", "all", "--name", "x"], "train all names its runs by method"),
+        (["eval"], "name one RUN or --experiment NAME"),
+        (["eval", "--experiment", "nosuch"], "has no FINISHED run"),
         (["train", "shadow", "--episodes", "0"], "--episodes must be at least 1"),
         (["train", "shadow", "--profile", "slow"], "unknown --profile 'slow'"),
         (["train", "shadow", "--resume", summary["run"]], "only a KILLED or FAILED run can be resumed"),

@@ -11,10 +11,14 @@ from peecctl.commands._common import JsonFlag, SetOverrides, open_store, print_j
 from peecctl.core.config import from_dict
 from peecctl.core.errors import UsageError
 
+METRIC_ROWS = ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "D_comm", "BIAC", "T_len", "S_P", "S_E")
+SUMMARY_METRICS = ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "T_len")
+
 
 def evaluate_run(
     ctx: typer.Context,
-    run: Annotated[str, typer.Argument(help="The run: its id, a unique prefix, or its name.")],
+    run: Annotated[str | None, typer.Argument(help="The run: its id, a unique prefix, or its name.")] = None,
+    experiment: Annotated[str | None, typer.Option("--experiment", help="Evaluate every FINISHED run of this experiment instead of one RUN.")] = None,
     episodes: Annotated[int | None, typer.Option("--episodes", help="Held-out episodes (default: evaluation.episodes, 500).")] = None,
     eval_seed: Annotated[int | None, typer.Option("--eval-seed", help="The evaluation seed (default: evaluation.seed).")] = None,
     set_: SetOverrides = None,
@@ -27,20 +31,50 @@ def evaluate_run(
 
     Overrides (--set game.shooting_radius=50) pin a game or reward parameter for every episode;
     the evaluation set id names the seeds and overrides, and evaluating again replaces its rows.
+    With --experiment, every FINISHED run of the experiment is evaluated on the same set.
     """
-    from peecctl.commands.train import resolve_device, set_threads
-    from peecctl.core.evaluation import choose_checkpoint, evaluate
-    from peecctl.core.metrics import compute_metrics
-    from peecctl.core.serialization import unpack
-    from peecctl.core.store.checkpoints import load_checkpoint
+    from peecctl.commands.train import resolve_device
 
+    if (run is None) == (experiment is None):
+        raise UsageError("name one RUN or --experiment NAME")
     if episodes is not None and episodes < 1:
         raise UsageError("--episodes must be at least 1")
     if eval_seed is not None and eval_seed < 0:
         raise UsageError("--eval-seed must be >= 0")
     device = resolve_device(device)
     store = open_store(ctx, db)
-    run_id = store.resolve_run(run)
+    if experiment is not None:
+        runs = store.runs(experiment=experiment, status="FINISHED")
+        if not len(runs):
+            raise UsageError(f"experiment {experiment!r} has no FINISHED run; see `peecctl runs list`")
+        run_ids = runs["id"].tolist()
+    else:
+        run_ids = [store.resolve_run(run)]
+    summaries = []
+    for run_id in run_ids:
+        summary, metrics = _evaluate_one(store, run_id, episodes, eval_seed, set_ or (), checkpoint, device)
+        summaries.append(summary)
+        if not as_json and experiment is None:
+            rows = [{"metric": name, "value": metrics[name].display(), "n": metrics[name].n} for name in METRIC_ROWS]
+            render(rows, as_json=False, title=f"run {run_id} on {summary['eval_set']} "
+                   f"(checkpoint at {summary['checkpoint']} episodes, {summary['seconds']:.1f} s)")
+    if as_json:
+        print_json(summaries[0] if experiment is None else summaries)
+    elif experiment is not None:
+        table = [{"run": s["run"], "method": s["method"], "seconds": s["seconds"],
+                  **{name: s[name]["value"] for name in SUMMARY_METRICS}} for s in summaries]
+        render(table, as_json=False, title=f"experiment {experiment} on {summaries[0]['eval_set']}")
+
+
+def _evaluate_one(store, run_id: str, episodes, eval_seed, overrides, checkpoint: str, device: str):
+    """Evaluate one run and store its records; returns (summary, metrics)."""
+    from peecctl.commands.train import set_threads
+    from peecctl.core.evaluation import choose_checkpoint, evaluate
+    from peecctl.core.methods import method_label
+    from peecctl.core.metrics import compute_metrics
+    from peecctl.core.serialization import unpack
+    from peecctl.core.store.checkpoints import load_checkpoint
+
     info = store.run(run_id)
     config = from_dict(info["config"])
     set_threads(config)
@@ -48,19 +82,14 @@ def evaluate_run(
     step = choose_checkpoint(checkpoints, store.metrics(run_id, key="validation/P_win"), checkpoint)
     state = unpack(load_checkpoint(store, run_id, step=step))
     tic = time.perf_counter()
-    eval_set, records = evaluate(config, state, episodes=episodes, eval_seed=eval_seed, overrides=set_ or (),
+    eval_set, records = evaluate(config, state, episodes=episodes, eval_seed=eval_seed, overrides=overrides,
                                  device=device)
     seconds = time.perf_counter() - tic
     if checkpoint != "latest":
         eval_set = f"{eval_set}+checkpoint={step}"
     store.add_episodes(run_id, eval_set, records)
     metrics = compute_metrics(records, width=config.game.width)
-    summary = {"run": run_id, "eval_set": eval_set, "checkpoint": step, "episodes": len(records),
-               "seconds": round(seconds, 3),
-               **{name: metrics[name].as_dict() for name in ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "T_len")}}
-    if as_json:
-        print_json(summary)
-        return
-    rows = [{"metric": name, "value": metrics[name].display(), "n": metrics[name].n}
-            for name in ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "D_comm", "BIAC", "T_len", "S_P", "S_E")]
-    render(rows, as_json=False, title=f"run {run_id} on {eval_set} (checkpoint at {step} episodes, {seconds:.1f} s)")
+    summary = {"run": run_id, "method": method_label(config), "eval_set": eval_set, "checkpoint": step,
+               "episodes": len(records), "seconds": round(seconds, 3),
+               **{name: metrics[name].as_dict() for name in SUMMARY_METRICS}}
+    return summary, metrics

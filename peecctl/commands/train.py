@@ -1,4 +1,9 @@
-"""``peecctl train METHOD``: co-train a pursuer and its SHADOW evader into the experiment store."""
+"""``peecctl train METHOD``: co-train a pursuer and its SHADOW evader into the experiment store.
+
+``METHOD`` is one of ``config.METHOD_NAMES`` (SHADOW and the six baselines of SPEC section 5;
+``periodic`` takes ``--k``), or ``all``: SHADOW and every baseline, periodic once per k of the
+paper's Table 1, one run each into one experiment, one after the other in this process.
+"""
 
 from __future__ import annotations
 
@@ -20,10 +25,11 @@ from peecctl.commands._common import (
     print_json,
     render,
 )
-from peecctl.core.config import PEECConfig, from_dict, load_config
+from peecctl.core.config import METHOD_NAMES, PEECConfig, from_dict, load_config
 from peecctl.core.errors import UsageError
 
-METHODS = ("shadow",)
+ALL = "all"
+METHODS = (*METHOD_NAMES, ALL)
 PROFILES = ("quick",)
 STOPPABLE = ("KILLED", "FAILED")
 
@@ -48,12 +54,14 @@ def resolve_device(device: str) -> str:
 
 
 def training_config(profile: str | None, config_file: Path | None, overrides: list[str] | None,
-                    episodes: int | None, seed: int | None) -> PEECConfig:
-    """SPEC's defaults, then the profile, then --config, then each --set, then --episodes and --seed."""
+                    episodes: int | None, seed: int | None, method: dict | None = None) -> PEECConfig:
+    """SPEC's defaults, then the profile, then --config, then each --set, then --episodes and
+    --seed, then the method (``{"name": ..., "k": ...}``) the command line names."""
     base = load_config(profile_file(profile)) if profile else None
     cfg = load_config(config_file, overrides or [], base=base)
     training = {k: v for k, v in (("episodes", episodes), ("seed", seed)) if v is not None}
-    return from_dict({"training": training}, cfg) if training else cfg
+    cfg = from_dict({"training": training}, cfg) if training else cfg
+    return from_dict({"method": method}, cfg) if method else cfg
 
 
 def set_threads(cfg: PEECConfig) -> None:
@@ -64,9 +72,10 @@ def set_threads(cfg: PEECConfig) -> None:
 
 def train(
     ctx: typer.Context,
-    method: Annotated[str, typer.Argument(help="What to train: " + ", ".join(METHODS) + ".")] = "shadow",
-    episodes: Annotated[int | None, typer.Option("--episodes", help="Training episodes (default: training.episodes, 20000).")] = None,
+    method: Annotated[str, typer.Argument(help="What to train: " + ", ".join(METHODS) + " (all: SHADOW and every baseline).")] = "shadow",
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Training episodes per run (default: training.episodes, 20000).")] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of the run (default: training.seed).")] = None,
+    k: Annotated[int | None, typer.Option("--k", help="periodic: query every K steps (default: method.k, 30).")] = None,
     config: ConfigFile = None,
     set_: SetOverrides = None,
     profile: Annotated[str | None, typer.Option("--profile", help="A shipped preset: quick (a few minutes, already learns).")] = None,
@@ -78,8 +87,7 @@ def train(
     as_json: JsonFlag = False,
 ) -> None:
     """Co-train METHOD's pursuer and a SHADOW evader; the run, its curve and checkpoints go to the store."""
-    from peecctl.core.serialization import unpack
-    from peecctl.core.training import CoTraining
+    from peecctl.core.methods import table_methods
 
     if method not in METHODS:
         raise UsageError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")
@@ -87,13 +95,51 @@ def train(
         raise UsageError("--episodes must be at least 1")
     if seed is not None and seed < 0:
         raise UsageError("--seed must be >= 0")
+    if k is not None and method != "periodic":
+        raise UsageError("--k is the period of method periodic; drop it or train periodic")
+    if k is not None and k < 1:
+        raise UsageError("--k must be at least 1")
     device = resolve_device(device)
     store = open_store(ctx, db)
-    err = Console(stderr=True)
 
     if resume is not None:
-        if any(v is not None for v in (episodes, seed, config, set_, profile, name)):
-            raise UsageError("--resume continues a run with its own config: drop --episodes/--seed/--config/--set/--profile/--name")
+        if any(v is not None for v in (episodes, seed, k, config, set_, profile, name)) or method == ALL:
+            raise UsageError("--resume continues a run with its own config: drop --episodes/--seed/--k/--config/--set/"
+                             "--profile/--name and the method 'all'")
+        summary = _train_one(store, None, device=device, as_json=as_json, resume=resume)
+        _print_summaries([summary], as_json)
+        if summary["status"] == "KILLED":
+            raise typer.Exit(130)
+        return
+    if method == ALL:
+        if name is not None:
+            raise UsageError("train all names its runs by method: drop --name")
+        configs = [training_config(profile, config, set_, episodes, seed, row["method"]) for row in table_methods()]
+        summaries = []
+        for cfg in configs:
+            summaries.append(_train_one(store, cfg, experiment=experiment, device=device, as_json=as_json))
+            if summaries[-1]["status"] == "KILLED":
+                break
+        _print_summaries(summaries, as_json, title=f"experiment {experiment}: {len(summaries)} of {len(configs)} runs")
+        if summaries[-1]["status"] == "KILLED":
+            raise typer.Exit(130)
+        return
+    cfg = training_config(profile, config, set_, episodes, seed, {"name": method, **({"k": k} if k is not None else {})})
+    summary = _train_one(store, cfg, name=name, experiment=experiment, device=device, as_json=as_json)
+    _print_summaries([summary], as_json)
+    if summary["status"] == "KILLED":
+        raise typer.Exit(130)
+
+
+def _train_one(store, cfg: PEECConfig | None, *, name: str | None = None, experiment: str = "default",
+               device: str = "cpu", as_json: bool = False, resume: str | None = None) -> dict:
+    """Train one run (or continue ``resume``) with a progress bar; returns its summary."""
+    from peecctl.core.methods import method_label
+    from peecctl.core.serialization import unpack
+    from peecctl.core.training import CoTraining
+
+    err = Console(stderr=True)
+    if resume is not None:
         run_id = store.resolve_run(resume)
         info = store.run(run_id)
         if info["status"] not in STOPPABLE:
@@ -106,13 +152,14 @@ def train(
         store.delete_metrics_after(run_id, episode=trainer.episodes_done)
         recorder = store.resume_run(run_id, device=device)
     else:
-        cfg = training_config(profile, config, set_, episodes, seed)
         set_threads(cfg)
         trainer = CoTraining(cfg, device)
-        recorder = store.start_run(method, config=cfg, experiment=experiment, name=name, device=device)
+        recorder = store.start_run(cfg.method.name, config=cfg, experiment=experiment, name=name, device=device)
 
+    label = method_label(cfg)
     run_info = store.run(recorder.id)
-    header = f"run {recorder.id} ({run_info['name']}): {method}, {cfg.training.episodes} episodes, seed {cfg.training.seed}, {device}"
+    header = (f"run {recorder.id} ({run_info['name']}): {label}, {cfg.training.episodes} episodes, "
+              f"seed {cfg.training.seed}, {device}")
     if as_json:
         err.print(header)
     else:
@@ -123,7 +170,7 @@ def train(
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TextColumn("{task.fields[rate]} ep/s  {task.fields[last]}"))
     with recorder as run, Progress(*columns, console=err, transient=False) as bar:
-        task = bar.add_task(method, total=cfg.training.episodes, completed=trainer.episodes_done, rate="-", last="")
+        task = bar.add_task(label, total=cfg.training.episodes, completed=trainer.episodes_done, rate="-", last="")
 
         def progress(tr: CoTraining, last: dict | None) -> None:
             elapsed = time.perf_counter() - start
@@ -138,17 +185,17 @@ def train(
             trainer.save(run)  # the current step, so --resume continues from exactly here
     final = store.run(recorder.id)
     wall = time.perf_counter() - start
-    summary = {
-        "run": recorder.id, "name": final["name"], "method": method, "status": final["status"],
+    return {
+        "run": recorder.id, "name": final["name"], "method": label, "status": final["status"],
         "episodes": trainer.episodes_done, "wall_s": round(wall, 2),
         "episodes_per_s": round((trainer.episodes_done - start_episodes) / wall, 3) if wall > 0 else None,
         **({k.removeprefix("validation/"): v for k, v in (last or {}).items() if k.startswith("validation/")}),
     }
+
+
+def _print_summaries(summaries: list[dict], as_json: bool, title: str = "training summary") -> None:
     if as_json:
-        print_json(summary)
-    else:
-        render([summary], as_json=False, title="training summary",
-               columns=[c for c in ("run", "status", "episodes", "wall_s", "episodes_per_s", "P_win", "P_shot",
-                                    "P_timeout", "C_ratio") if c in summary])
-    if final["status"] == "KILLED":
-        raise typer.Exit(130)
+        print_json(summaries[0] if len(summaries) == 1 and title == "training summary" else summaries)
+        return
+    columns = ["run", "method", "status", "episodes", "wall_s", "episodes_per_s", "P_win", "P_shot", "P_timeout", "C_ratio"]
+    render(summaries, as_json=False, title=title, columns=[c for c in columns if any(c in s for s in summaries)])

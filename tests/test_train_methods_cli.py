@@ -1,0 +1,66 @@
+"""`peecctl train METHOD` for every method through the CLI: a FINISHED run that records its
+method and hyperparameters, evaluates, and reports under its label."""
+
+import json
+
+import pytest
+
+from peecctl.core.config import METHOD_NAMES, from_dict
+from peecctl.core.methods import LEARNED_BASELINES, method_label
+from peecctl.core.store import Store
+from tests.conftest import TINY_TRAINING
+
+TINY = [a for s in TINY_TRAINING for a in ("--set", s)]
+
+
+def available(method: str) -> bool:
+    """A learned baseline whose module is not written yet is skipped, not failed."""
+    if method not in LEARNED_BASELINES:
+        return True
+    import importlib.util
+
+    return importlib.util.find_spec(LEARNED_BASELINES[method].split(":")[0]) is not None
+
+
+@pytest.mark.parametrize("method", METHOD_NAMES)
+def test_train_method_writes_a_finished_run_that_evaluates(cli, tmp_path, method):
+    if not available(method):
+        pytest.skip(f"{method} is not built")
+    db = tmp_path / "runs.db"
+    extra = ["--k", "5"] if method == "periodic" else []
+    result = cli("--db", db, "train", method, *TINY, "--episodes", 8, *extra, "--json")
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["status"] == "FINISHED" and summary["episodes"] == 8
+    store = Store(str(db))
+    run = store.run(summary["run"])
+    config = from_dict(run["config"])
+    assert run["method"] == method and config.method.name == method
+    assert summary["method"] == method_label(config)
+    if method == "periodic":
+        assert config.method.k == 5 and summary["method"] == "periodic k=5"
+    keys = set(store.metrics(summary["run"])["key"])
+    assert "validation/P_win" in keys and any(k.startswith("train/pursuer/") and k.endswith("loss") for k in keys)
+    evaluated = cli("--db", db, "eval", summary["run"], "--episodes", 6, "--json")
+    assert evaluated.exit_code == 0, evaluated.output
+    episodes = store.episodes(summary["run"])
+    assert len(episodes) == 6
+    if method == "no-comm":
+        assert episodes["queries"].sum() == 0
+    if method == "periodic":
+        assert all(all(t % 5 == 0 and t > 0 for t in steps) for steps in episodes["query_steps"])
+
+
+def test_eval_experiment_and_report_label_every_periodic_run_by_k(cli, tmp_path):
+    db = tmp_path / "runs.db"
+    for k in (5, 10):
+        result = cli("--db", db, "train", "periodic", "--k", k, *TINY, "--episodes", 4, "--experiment", "table")
+        assert result.exit_code == 0, result.output
+    result = cli("--db", db, "eval", "--experiment", "table", "--episodes", 4, "--json")
+    assert result.exit_code == 0, result.output
+    assert [s["method"] for s in json.loads(result.stdout)] == ["periodic k=5", "periodic k=10"]
+    out = tmp_path / "report.md"
+    result = cli("--db", db, "report", "--experiment", "table", "--out", out)
+    assert result.exit_code == 0, result.output
+    text = out.read_text()
+    assert "periodic k=5" in text and "periodic k=10" in text
