@@ -172,8 +172,14 @@ class HyARConfig:
     vae_hidden_dim: int = _field(64, "hidden width of the VAE's encoder and decoder", ge=1)
     vae_pretrain_updates: int = _field(2_000, "VAE updates on the warm-up experience before TD3 starts", ge=0)
     vae_update_every: int = _field(10, "TD3 updates per VAE update after the pre-training", ge=1)
+    vae_batch_size: int = _field(64, "transitions per VAE update (HyAR's code: 64)", ge=1)
     kl_weight: float = _field(0.5, "weight of the VAE's KL term", ge=0)
     dynamics_weight: float = _field(1.0, "weight of the VAE's next-state prediction term (HyAR's dynamics predictive loss)", ge=0)
+    latent_range: float = _field(
+        96.0, "latent space constraint: the central percentage of encoded latents, per dimension, the actor's "
+        "z in [-1, 1] is mapped onto (96: the 2nd to the 98th percentile, as HyAR's code)", gt=0, le=100)
+    latent_range_batch: int = _field(
+        5_000, "transitions encoded to measure the latent range after every VAE update (HyAR's code: 5000)", ge=2)
 
 
 @dataclass
@@ -237,6 +243,12 @@ class EvaluationConfig:
         20_240_601,
         "the one fixed evaluation seed; its episode seeds come from a stream training never draws from",
         ge=0,
+    )
+    amp: str = _field(
+        "off",
+        "precision of the networks while evaluating: off (fp32, as validation acts) or bf16 (autocast; "
+        "faster on AMX CPUs and GPUs, slightly different numbers: the evaluation set id then says +amp=bf16)",
+        choices=("off", "bf16"),
     )
 
 

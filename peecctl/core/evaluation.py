@@ -25,6 +25,16 @@ from peecctl.core.seeding import EVALUATION, episode_seeds
 
 #: Sections an evaluation may override: the game and the rewards, never the learners.
 EVALUATION_SECTIONS = ("game", "rewards")
+#: Evaluation settings an evaluation may also change (they change the numbers, so the set id names them).
+EVALUATION_KEYS = ("evaluation.amp",)
+
+
+def _dotted(tree: dict, prefix: str = "") -> list[str]:
+    """``{"game": {"dt": 1}}`` -> ``["game.dt"]``."""
+    out = []
+    for key, value in tree.items():
+        out += _dotted(value, f"{prefix}{key}.") if isinstance(value, dict) else [f"{prefix}{key}"]
+    return out
 
 
 def evaluation_config(run_config: PEECConfig, overrides: list[str] | tuple[str, ...] = ()) -> PEECConfig:
@@ -32,8 +42,10 @@ def evaluation_config(run_config: PEECConfig, overrides: list[str] | tuple[str, 
     config = run_config
     for text in overrides:
         tree = parse_override(text)
-        if set(tree) - set(EVALUATION_SECTIONS):
-            raise UsageError(f"--set {text!r}: an evaluation may only change {', '.join(s + '.*' for s in EVALUATION_SECTIONS)}")
+        keys = _dotted(tree)
+        if any(k.split(".")[0] not in EVALUATION_SECTIONS and k not in EVALUATION_KEYS for k in keys):
+            allowed = ", ".join([*(s + ".*" for s in EVALUATION_SECTIONS), *EVALUATION_KEYS])
+            raise UsageError(f"--set {text!r}: an evaluation may only change {allowed}")
         config = from_dict(tree, config)
     return config
 
@@ -42,7 +54,10 @@ def evaluation_set_id(episodes: int, eval_seed: int, run_config: PEECConfig, con
     """``heldout-n500-s20240601`` plus the settings that differ from the run's, e.g. ``+game.shooting_radius=50``."""
     base, new = flatten(run_config), flatten(config)
     changed = []
-    for key in sorted(k for k in new if k.split(".")[0] in EVALUATION_SECTIONS and new[k] != base[k]):
+    defaults = flatten(PEECConfig())
+    changed_keys = [k for k in new if k.split(".")[0] in EVALUATION_SECTIONS and new[k] != base[k]]
+    changed_keys += [k for k in EVALUATION_KEYS if new[k] != defaults[k]]
+    for key in sorted(changed_keys):
         value = new[key]
         if isinstance(value, list) and value[0] == value[1]:
             value = value[0]
@@ -54,6 +69,11 @@ def evaluation_set_id(episodes: int, eval_seed: int, run_config: PEECConfig, con
         digest = hashlib.sha256(ident.encode()).hexdigest()[:12]
         ident = f"heldout-n{episodes}-s{eval_seed}+{digest}"
     return ident
+
+
+def acting_precision(device, amp: str):
+    """The autocast context evaluation acts in: bf16 with ``amp == "bf16"``, else fp32."""
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=amp == "bf16")
 
 
 def evaluation_seeds(eval_seed: int, episodes: int) -> np.ndarray:
@@ -81,7 +101,8 @@ def evaluate(run_config: PEECConfig, policy_state: dict, *, episodes: int | None
     config = evaluation_config(run_config, overrides)
     players = load_players(run_config, policy_state, device)
     seeds = evaluation_seeds(eval_seed, episodes)
-    records = play_episodes(config, seeds, players["pursuer"], players["evader"], deterministic=True, series=True)
+    with acting_precision(device, config.evaluation.amp):
+        records = play_episodes(config, seeds, players["pursuer"], players["evader"], deterministic=True, series=True)
     return evaluation_set_id(episodes, eval_seed, run_config, config), records
 
 

@@ -202,9 +202,9 @@ class OpponentModel:
         self._pending = (features, last_xy, starts)
         x = torch.as_tensor(features, device=self.device)[None]
         raw, self.hidden = self.net(x, self.hidden)
-        position, sigma = self._decode(raw[0], torch.as_tensor(last_xy, device=self.device))
+        position, sigma = self._decode(raw[0].float(), torch.as_tensor(last_xy, device=self.device))
         width = self.game.width
-        return (position * width).cpu().numpy().astype(np.float64), (sigma * width).cpu().numpy().astype(np.float64)
+        return (position.float() * width).cpu().numpy().astype(np.float64), (sigma.float() * width).cpu().numpy().astype(np.float64)
 
     def estimate(self, inputs: dict, episode_starts=None) -> OpponentEstimate:
         """:meth:`predict` as an :class:`OpponentEstimate` for ``Mediator.observations``."""

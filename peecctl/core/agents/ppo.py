@@ -233,10 +233,10 @@ class RecurrentPPO:
         if deterministic:
             q = (logits > 0).to(torch.float32)
         else:
-            p = torch.sigmoid(logits).cpu().numpy()
+            p = torch.sigmoid(logits.float()).cpu().numpy()
             q = torch.as_tensor(self.rng.random(p.shape) < p, dtype=torch.float32, device=self.device)
         logp = bernoulli_log_prob(logits, q)
-        return q.cpu().numpy().astype(np.int64), logp.cpu().numpy(), value[0, :, 0].cpu().numpy()
+        return q.cpu().numpy().astype(np.int64), logp.float().cpu().numpy(), value[0, :, 0].float().cpu().numpy()
 
     @torch.no_grad()
     def decide(self, obs) -> np.ndarray:
@@ -251,7 +251,7 @@ class RecurrentPPO:
     def value(self, obs) -> np.ndarray:
         """V(obs) (B,) one step on from the current memory, which stays as it was."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)[None]
-        return self.value_net(x, self.hidden[1])[0][0, :, 0].cpu().numpy()
+        return self.value_net(x, self.hidden[1])[0][0, :, 0].float().cpu().numpy()
 
     def new_rollout(self, steps: int | None = None) -> RolloutBuffer:
         """An empty rollout of ``steps`` (default ``ppo.rollout_steps``) that starts from the current memory."""

@@ -110,7 +110,7 @@ class RecurrentTD3:
         """Steering a (B,) in [-1, 1] for the observations (B, obs_dim) of B running episodes."""
         obs = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
         out, self.hidden = self.actor(obs[None], self.hidden)
-        action = torch.tanh(out[0, :, 0]).cpu().numpy()
+        action = torch.tanh(out[0, :, 0].float()).cpu().numpy()
         if uniform:
             return self.rng.uniform(-1.0, 1.0, size=action.shape).astype(np.float32)
         if explore and self.cfg.exploration_noise > 0:
