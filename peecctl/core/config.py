@@ -101,6 +101,13 @@ class TD3Config:
     update_every: int = _field(
         512, "transitions added to the replay (all lanes together) per TD3 update (critic step)", ge=1
     )
+    preactivation_penalty: float = _field(
+        1.0,
+        "weight of the actor-loss penalty mean(max(0, |pre-tanh output| - 2.5)^2): zero while |a| < 0.987, it "
+        "keeps tanh out of saturation, where its gradient vanishes and the policy freezes at full steering "
+        "(docs/learners.md)",
+        ge=0,
+    )
 
 
 @dataclass
@@ -173,8 +180,12 @@ class HyARConfig:
     vae_pretrain_updates: int = _field(2_000, "VAE updates on the warm-up experience before TD3 starts", ge=0)
     vae_update_every: int = _field(10, "TD3 updates per VAE update after the pre-training", ge=1)
     vae_batch_size: int = _field(64, "transitions per VAE update (HyAR's code: 64)", ge=1)
-    kl_weight: float = _field(0.5, "weight of the VAE's KL term", ge=0)
-    dynamics_weight: float = _field(1.0, "weight of the VAE's next-state prediction term (HyAR's dynamics predictive loss)", ge=0)
+    kl_weight: float = _field(
+        0.25, "weight of the VAE's KL term (mean over latent dimensions), relative to the steering "
+        "reconstruction MSE (HyAR's code: 2 MSE + 1 dynamics + 0.5 KL, here divided by 2)", ge=0)
+    dynamics_weight: float = _field(
+        0.5, "weight of the VAE's next-state prediction term (HyAR's dynamics predictive loss), relative to "
+        "the steering reconstruction MSE", ge=0)
     latent_range: float = _field(
         96.0, "latent space constraint: the central percentage of encoded latents, per dimension, the actor's "
         "z in [-1, 1] is mapped onto (96: the 2nd to the 98th percentile, as HyAR's code)", gt=0, le=100)

@@ -25,6 +25,7 @@ which :meth:`CoTraining.load_state_dict` continues exactly as an uninterrupted r
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections import defaultdict
@@ -78,7 +79,8 @@ class MemorySink:
         return len(rows)
 
     def save_checkpoint(self, obj, *, step=None, name=None, keep_last=None):
-        self.checkpoints[name or f"step-{step}"] = obj
+        # a copy, as a file would be: the live state goes on changing with training
+        self.checkpoints[name or f"step-{step}"] = copy.deepcopy(obj)
 
     def curve(self, key: str) -> list[float]:
         return [r["value"] for r in self.rows if r["key"] == key]

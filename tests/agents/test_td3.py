@@ -194,3 +194,29 @@ def test_bf16_autocast_update_runs_and_stays_close_to_fp32():
     batch = fp32.sample(replay)
     a, b = fp32.update(batch), bf16.update(batch)
     assert b["critic_loss"] == pytest.approx(a["critic_loss"], rel=0.05)
+
+
+@pytest.mark.parametrize("penalty", [1.0, 0.0])
+def test_the_saturation_penalty_pulls_a_saturated_actor_back_into_the_range_of_tanh(penalty):
+    config = small_config(lr=1e-2)
+    config = dataclasses.replace(config, td3=dataclasses.replace(config.td3, preactivation_penalty=penalty, policy_delay=1))
+    agent = RecurrentTD3(OBS_DIM, config, seed=0)
+    with torch.no_grad():
+        agent.actor.head[-1].bias.fill_(8.0)  # pre-tanh outputs about 8: tanh' = 5e-7, no gradient from Q
+    batch = agent.sample(replay_with_data())
+    pre = lambda: agent.actor(batch.obs)[0].detach().abs().mean().item()  # noqa: E731
+    assert pre() > 7
+    for _ in range(40):
+        stats = agent.update(batch)
+    if penalty:
+        assert pre() < 3.0 and stats["actor_saturation"] < 1.0
+    else:
+        assert pre() > 7  # without the penalty the saturated actor stays where it is
+
+
+def test_the_saturation_penalty_is_zero_inside_the_margin():
+    from peecctl.core.agents.td3 import SATURATION_MARGIN, saturation_penalty
+
+    pre = torch.tensor([-4.0, -2.5, 0.0, 1.0, 2.5, 3.0])
+    expected = torch.tensor([(4.0 - SATURATION_MARGIN) ** 2, 0, 0, 0, 0, (3.0 - SATURATION_MARGIN) ** 2])
+    assert torch.allclose(saturation_penalty(pre), expected)

@@ -47,6 +47,15 @@ from peecctl.core.config import AgentConfig
 ACTION_DIM = 1
 
 
+#: |pre-tanh action| beyond which the actor loss pushes back (tanh(2.5) = 0.987).
+SATURATION_MARGIN = 2.5
+
+
+def saturation_penalty(pre_action: torch.Tensor) -> torch.Tensor:
+    """max(0, |pre| - SATURATION_MARGIN)^2 elementwise: zero inside the useful range of tanh."""
+    return torch.relu(pre_action.abs() - SATURATION_MARGIN) ** 2
+
+
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     mask = mask.to(x.dtype)
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
@@ -63,15 +72,16 @@ class RecurrentTD3:
     call brings another batch size after a reset of every lane).
     """
 
-    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1):
-        self.obs_dim, self.config, self.cfg = obs_dim, config, config.td3
+    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
+                 action_dim: int = ACTION_DIM):
+        self.obs_dim, self.action_dim, self.config, self.cfg = obs_dim, action_dim, config, config.td3
         self.device = torch.device(device)
         init_seed, noise_seed, rng_seed = learner_seeds(seed, 3)
         hidden, memory = config.hidden_dim, config.memory
 
         def build():
-            actor = SequenceNet(obs_dim, hidden, ACTION_DIM, memory)
-            critics = (QNet(obs_dim, ACTION_DIM, hidden, memory), QNet(obs_dim, ACTION_DIM, hidden, memory))
+            actor = SequenceNet(obs_dim, hidden, action_dim, memory)
+            critics = (QNet(obs_dim, action_dim, hidden, memory), QNet(obs_dim, action_dim, hidden, memory))
             return actor, critics
 
         actor, (critic1, critic2) = build_seeded(init_seed, build)
@@ -162,17 +172,23 @@ class RecurrentTD3:
 
         if self.updates % self.cfg.policy_delay == 0:
             with autocast(self.device, self.config.amp):
-                action = torch.tanh(self.actor(batch.obs)[0].float())  # (W, batch, 1)
+                pre_action = self.actor(batch.obs)[0].float()  # (W, batch, 1), before tanh
+                action = torch.tanh(pre_action)
                 with torch.no_grad():
                     features = self.critic1.features(batch.obs)[0]  # the memory ignores the action
                 q = self.critic1.q(features, action).float()
-            actor_loss = -_masked_mean(q, batch.mask)
+            # -Q, plus a wall against tanh saturation: a saturated tanh passes no gradient, and an
+            # actor whose pre-tanh output reaches |pre| >> 1 would never move again
+            saturation = _masked_mean(saturation_penalty(pre_action).mean(-1), batch.mask)
+            actor_loss = -_masked_mean(q, batch.mask) + self.cfg.preactivation_penalty * saturation
             self.actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_optimizer.step()
             self.critic_optimizer.zero_grad(set_to_none=True)  # the actor loss reached the critic head
             self._soft_update()
             stats["actor_loss"] = float(actor_loss.detach())
+            stats["actor_saturation"] = float(saturation.detach())
+            stats["actor_abs_preactivation"] = float(_masked_mean(pre_action.detach().abs().mean(-1), batch.mask))
         return stats
 
     @torch.no_grad()
