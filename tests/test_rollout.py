@@ -61,3 +61,47 @@ def test_the_opponent_model_predicts_before_seeing_the_answer_and_its_sigma_is_r
     seen_zero = np.flatnonzero(sigma == 0) + 1  # sigma[i] is the state of step i + 1
     assert set(seen_zero) <= set(steps_after_query)
     assert np.all(sigma[sigma != 0] == np.float32(40.0))
+
+
+def _play(monkeypatch, compact: bool, config, make_players, seeds):
+    import peecctl.core.rollout as rollout
+
+    monkeypatch.setattr(rollout, "COMPACT_MIN_LANES", 8 if compact else 10**9)
+    pursuer, evader = make_players()
+    return play_episodes(config, seeds, pursuer, evader, series=True, positions=True)
+
+
+def test_dropping_finished_episodes_from_the_batch_changes_no_record(monkeypatch):
+    config = PEECConfig()
+    seeds = np.arange(120)
+    make = lambda: (ScriptedPlayer(ScriptedPursuer(7)), ScriptedPlayer(ScriptedEvader()))  # noqa: E731
+    whole = _play(monkeypatch, False, config, make, seeds)
+    compacted = _play(monkeypatch, True, config, make, seeds)
+    assert whole["length"].min() < whole["length"].max() / 2  # episodes end at different times: compaction ran
+    for column in ("outcome", "length", "queries", "query_steps", "query_distances", "pursuer_payoff", "evader_payoff",
+                   "steering_cost_pursuer", "speed_ratio", "shooting_radius"):
+        assert whole[column].astype(str).tolist() == compacted[column].astype(str).tolist(), column
+    for column in ("pursuer_xy", "evader_xy", "sigma_pursuer"):
+        for a, b in zip(whole[column], compacted[column], strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_learned_players_keep_their_memory_when_the_batch_shrinks(monkeypatch, tiny_config):
+    from peecctl.core.methods import build_players
+
+    config = tiny_config("game.horizon=300")
+
+    def make():
+        players = build_players(config, learning=False)
+        return players["pursuer"], players["evader"]
+
+    whole = _play(monkeypatch, False, config, make, np.arange(100))
+    compacted = _play(monkeypatch, True, config, make, np.arange(100))
+    assert whole["length"].min() < 150 and whole["length"].max() == 300
+    assert whole["outcome"].tolist() == compacted["outcome"].tolist()
+    assert whole["length"].tolist() == compacted["length"].tolist()
+    assert whole["query_steps"].tolist() == compacted["query_steps"].tolist()
+    # a memory cut to the wrong lanes would send the policies elsewhere; float rounding of
+    # another batch size moves them by micrometres
+    worst = max(np.abs(a - b).max() for a, b in zip(whole["pursuer_xy"], compacted["pursuer_xy"], strict=True))
+    assert worst < 1e-3

@@ -222,6 +222,17 @@ class PEECGame:
         for name in self.STATE_ARRAYS:
             setattr(self, name, np.array(state[name]))
 
+    #: State arrays with the player axis first, (2, B); the others have the episode axis first.
+    PLAYER_ARRAYS = ("x", "y", "psi", "cos_psi", "sin_psi", "speed")
+
+    def keep_lanes(self, lanes) -> None:
+        """Keep only the episode slots ``lanes`` (indices, in their order): the batch shrinks to them."""
+        lanes = np.asarray(lanes, dtype=np.int64)
+        for name in self.STATE_ARRAYS:
+            array = getattr(self, name)
+            setattr(self, name, array[:, lanes] if name in self.PLAYER_ARRAYS else array[lanes])
+        self.num_episodes = len(lanes)
+
     # -- reset -----------------------------------------------------------------------------
 
     def reset(

@@ -96,6 +96,11 @@ class Mediator:
         for name in self.STATE_ARRAYS:
             setattr(self, name, np.array(state[name]))
 
+    def keep_lanes(self, lanes) -> None:
+        """Keep only the episode slots ``lanes``, as :meth:`PEECGame.keep_lanes` (call both)."""
+        for name in self.STATE_ARRAYS:
+            setattr(self, name, getattr(self, name)[np.asarray(lanes, dtype=np.int64)])
+
     def update(self, info: StepInfo) -> None:
         """Record what the step revealed: a survived query shows both players the full state."""
         seen = info.observed

@@ -25,6 +25,10 @@ from peecctl.core.config import PEECConfig
 from peecctl.core.game import OUTCOME_NAMES, PEECGame, StepInfo
 from peecctl.core.mediator import FIELD, Mediator, OpponentEstimate
 
+#: :func:`play_episodes` drops finished episodes from the batch once half of it has finished,
+#: down to batches of this many lanes (smaller batches cost the networks about the same).
+COMPACT_MIN_LANES = 32
+
 
 class Player(Protocol):
     """What the rollout needs of a player (learned or scripted), for B lanes at once."""
@@ -34,6 +38,9 @@ class Player(Protocol):
 
     def reset_lanes(self, mask: np.ndarray) -> None:
         """Zero the memory of the lanes in ``mask`` (B,) bool: they start new episodes."""
+
+    def keep_lanes(self, lanes: np.ndarray) -> None:
+        """Keep only the memory of the lanes ``lanes`` (indices): the batch shrinks to them."""
 
     def estimate(self, inputs: dict[str, np.ndarray]) -> OpponentEstimate | None:
         """The opponent model's estimate from ``Mediator.opponent_model_inputs``, or None."""
@@ -52,6 +59,9 @@ class ScriptedPlayer:
         pass
 
     def reset_lanes(self, mask) -> None:
+        pass
+
+    def keep_lanes(self, lanes) -> None:
         pass
 
     def estimate(self, inputs) -> None:
@@ -114,41 +124,58 @@ def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *,
     pursuer.begin(n)
     evader.begin(n)
     obs_p, obs_e = mediator.observations()
+    speed_ratio, shooting_radius = game.speed_ratio.copy(), game.shooting_radius.copy()
+    outcome, length = game.outcome.copy(), game.step_count.copy()
+    lanes = np.arange(n)  # the episode each slot of the (shrinking) batch plays
     payoff_p, payoff_e = np.zeros(n), np.zeros(n)
     cost_p, cost_e = np.zeros(n), np.zeros(n)
-    query_steps: list[np.ndarray] = []      # per step: (B,) bool
-    query_distance: list[np.ndarray] = []   # per step: (B,) m
+    query_steps: list[np.ndarray] = []      # per step: (n,) the step t of a query, -1 where none
+    query_distance: list[np.ndarray] = []   # per step: (n,) m
     sigmas_p, sigmas_e, errors, elapsed = [], [], [], []
-    path_p, path_e = [game.pursuer_xy], [game.evader_xy]  # per step: (B, 2)
+    path_p, path_e = [game.pursuer_xy], [game.evader_xy]  # per step: (n, 2)
+
+    def full(values, fill=np.nan):  # a per-slot array (B, ...) as one per episode (n, ...)
+        out = np.full((n, *np.shape(values)[1:]), fill, dtype=np.result_type(values, fill))
+        out[lanes] = values
+        return out
+
     while not game.done.all():
+        running = ~game.done
+        if len(lanes) >= 2 * COMPACT_MIN_LANES and running.sum() <= len(lanes) // 2:
+            # half the batch has finished: play on with the running episodes only
+            keep = np.flatnonzero(running)
+            outcome[lanes], length[lanes] = game.outcome, game.step_count
+            for part in (game, mediator, pursuer, evader):
+                part.keep_lanes(keep)
+            lanes, obs_p, obs_e = lanes[keep], obs_p[keep], obs_e[keep]
         t_before = game.step_count.copy()
         step = step_players(game, mediator, pursuer, evader, obs_p, obs_e, deterministic)
         info = step.info
-        payoff_p += info.reward_pursuer
-        payoff_e += info.reward_evader
-        cost_p += info.steering_cost_pursuer
-        cost_e += info.steering_cost_evader
-        query_steps.append(np.where(info.query, t_before, -1))
-        query_distance.append(info.distance)
+        payoff_p[lanes] += info.reward_pursuer
+        payoff_e[lanes] += info.reward_evader
+        cost_p[lanes] += info.steering_cost_pursuer
+        cost_e[lanes] += info.steering_cost_evader
+        query_steps.append(full(np.where(info.query, t_before, -1), -1))
+        query_distance.append(full(info.distance))
         if series:
-            sigmas_p.append(_seen_sigma(step.pursuer_estimate, step.next_obs_pursuer, config.game.width))
-            sigmas_e.append(_seen_sigma(step.evader_estimate, step.next_obs_evader, config.game.width))
+            sigmas_p.append(full(_seen_sigma(step.pursuer_estimate, step.next_obs_pursuer, config.game.width)))
+            sigmas_e.append(full(_seen_sigma(step.evader_estimate, step.next_obs_evader, config.game.width)))
             truth = game.evader_xy
             guess = truth if step.pursuer_estimate is None else step.pursuer_estimate.position
-            errors.append(np.linalg.norm(np.asarray(guess) - truth, axis=1))
-            elapsed.append(t_before + 1 - mediator.t0)
+            errors.append(full(np.linalg.norm(np.asarray(guess) - truth, axis=1)))
+            elapsed.append(full(t_before + 1 - mediator.t0, -1))
         if positions:
-            path_p.append(game.pursuer_xy)
-            path_e.append(game.evader_xy)
+            path_p.append(full(game.pursuer_xy))
+            path_e.append(full(game.evader_xy))
         obs_p, obs_e = step.next_obs_pursuer, step.next_obs_evader
-    length = game.step_count.copy()
+    outcome[lanes], length[lanes] = game.outcome, game.step_count
     asked = np.array(query_steps)           # (steps, B), -1 where no query
     distances = np.array(query_distance)    # (steps, B)
     rows = {
         "seed": seeds,
-        "speed_ratio": game.speed_ratio.copy(),
-        "shooting_radius": game.shooting_radius.copy(),
-        "outcome": [OUTCOME_NAMES[o] for o in game.outcome],
+        "speed_ratio": speed_ratio,
+        "shooting_radius": shooting_radius,
+        "outcome": [OUTCOME_NAMES[o] for o in outcome],
         "length": length,
         "queries": (asked >= 0).sum(axis=0),
         "query_steps": [asked[asked[:, i] >= 0, i].tolist() for i in range(n)],

@@ -15,6 +15,7 @@ from collections import defaultdict
 from contextlib import contextmanager
 
 import numpy as np
+import torch
 
 from peecctl.core.agents.opponent_model import OpponentModel
 from peecctl.core.config import AgentConfig, PEECConfig
@@ -67,6 +68,16 @@ class LearningPlayer:
         for module in self.modules.values():
             module.reset_hidden(mask)
         self.starts = mask.copy() if len(self.starts) != len(mask) else self.starts | mask
+
+    def keep_lanes(self, lanes) -> None:
+        """Keep only the acting memory of the lanes ``lanes`` (indices): the batch shrinks to them
+        (evaluation drops finished episodes this way). Every module's acting state is cut along
+        its lane axis: tensors (layers, B, H), arrays (B, ...)."""
+        lanes = np.asarray(lanes, dtype=np.int64)
+        count = len(self.starts)
+        for module in self.modules.values():
+            module.restore_acting_state(_cut_lanes(module.acting_state(), lanes, count))
+        self.starts = self.starts[lanes]
 
     def estimate(self, inputs: dict) -> OpponentEstimate | None:
         if self.opponent_model is None:
@@ -143,3 +154,16 @@ class LearningPlayer:
         self.starts = np.asarray(state["starts"], dtype=bool).copy()
         self.transitions = int(state["transitions"])
         self.update_seconds = defaultdict(float, state.get("update_seconds", {}))
+
+
+def _cut_lanes(state, lanes: np.ndarray, count: int):
+    """``state`` (nested dicts, tuples, lists) with every lane axis of length ``count`` cut to ``lanes``."""
+    if isinstance(state, torch.Tensor):
+        return state[:, torch.as_tensor(lanes, device=state.device)] if state.dim() == 3 and state.shape[1] == count else state
+    if isinstance(state, np.ndarray):
+        return state[lanes] if state.ndim >= 1 and state.shape[0] == count else state
+    if isinstance(state, dict):
+        return {k: _cut_lanes(v, lanes, count) for k, v in state.items()}
+    if isinstance(state, (tuple, list)):
+        return type(state)(_cut_lanes(v, lanes, count) for v in state)
+    return state
