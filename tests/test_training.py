@@ -1,6 +1,5 @@
 """Co-training: a tiny but real run records its curve and checkpoints, resumes exactly, stops on divergence."""
 
-import io
 
 import numpy as np
 import pytest
@@ -8,11 +7,13 @@ import torch
 
 from peecctl.core.serialization import pack, unpack
 from peecctl.core.training import CoTraining, MemorySink, TrainingDiverged
-
-
-def comparable(rows):
-    return [(r["key"], r["episode"], r["step"], r["value"]) for r in rows
-            if not r["key"].startswith(("speed/", "time/"))]
+from tests.training_checks import (
+    assert_acts_alike,
+    assert_same_parameters,
+    comparable,
+    interrupted_run,
+    resume,
+)
 
 
 def test_a_tiny_run_validates_checkpoints_and_updates_every_learner(tiny_config):
@@ -50,26 +51,11 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(tiny_config):
     whole = MemorySink()
     uninterrupted = CoTraining(config)
     uninterrupted.run(whole)
-
-    first = CoTraining(config)
-    parts = MemorySink()
-    first.validate_untrained(parts)
-    for _ in range(150):  # stop between two validations, as a kill would
-        first.step()
-        if first.validation_due:
-            parts.log_metrics(first.validate())
-            first.save(parts)
+    first, parts = interrupted_run(config, steps=150)
     assert 8 <= first.episodes_done < 24
-    buffer = io.BytesIO()
-    torch.save(pack(first.state_dict()), buffer)
-    buffer.seek(0)
-    resumed = CoTraining(config)
-    resumed.load_state_dict(unpack(torch.load(buffer, weights_only=True)))
-    resumed.run(parts)
+    resumed = resume(first, parts, config)
     assert comparable(parts.rows) == comparable(whole.rows)
-    for a, b in zip(uninterrupted.pursuer.navigation.actor.parameters(), resumed.pursuer.navigation.actor.parameters(),
-                    strict=True):
-        assert torch.equal(a, b)
+    assert_same_parameters(uninterrupted.pursuer.navigation.actor, resumed.pursuer.navigation.actor)
 
 
 def test_validation_leaves_the_training_memory_untouched(tiny_config):
@@ -104,15 +90,7 @@ def test_a_policy_checkpoint_holds_only_the_acting_networks_and_acts_as_the_trai
     size = lambda state: sum(t.numel() for t in _tensors(state))  # noqa: E731
     assert size(policy) * 3 < size(trainer.state_dict()["players"])
     players = load_players(config, policy)
-    obs = np.random.default_rng(0).random((5, 18)).astype(np.float32)
-    with trainer.pursuer.separate_memory():
-        trainer.pursuer.begin(5)
-        players["pursuer"].begin(5)
-        for _ in range(3):
-            expected = trainer.pursuer.act(obs, deterministic=True)
-            got = players["pursuer"].act(obs, deterministic=True)
-            np.testing.assert_array_equal(expected[0], got[0])
-            np.testing.assert_array_equal(expected[1], got[1])
+    assert_acts_alike(trainer.pursuer, players["pursuer"])
 
 
 def _tensors(obj):

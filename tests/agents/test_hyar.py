@@ -2,7 +2,6 @@
 latent space, acting modes, checkpoints, and the pursuer in a tiny co-training run."""
 
 import dataclasses
-import io
 
 import numpy as np
 import pytest
@@ -15,6 +14,14 @@ from peecctl.core.config import load_config
 from peecctl.core.serialization import pack, unpack
 from peecctl.core.training import CoTraining, MemorySink
 from tests.conftest import TINY_TRAINING
+from tests.training_checks import (
+    assert_acts_alike,
+    assert_same_parameters,
+    comparable,
+    interrupted_run,
+    resume,
+    through_a_file,
+)
 
 OBS_DIM = 18
 
@@ -60,14 +67,6 @@ def reconstruction_error(learner, replay, through_range=False):
         if through_range:
             z = vae.to_latent(vae.to_unit(z))
         return float((vae.decode(z, e, s)[0] - u).abs().mean())
-
-
-def saved_and_loaded(state):
-    """``state`` through a checkpoint file (an in-memory state shares the optimisers' tensors)."""
-    buffer = io.BytesIO()
-    torch.save(pack(state), buffer)
-    buffer.seek(0)
-    return unpack(torch.load(buffer, weights_only=True))
 
 
 def params(module):
@@ -224,7 +223,7 @@ def test_learner_state_round_trip_gives_identical_actions_and_updates():
     obs = np.random.default_rng(0).uniform(-1, 1, (3, OBS_DIM)).astype(np.float32)
     learner.act(obs)
     copy = HyARLearner(OBS_DIM, config, seed=99, lanes=3)
-    copy.load_state_dict(saved_and_loaded(learner.state_dict()))
+    copy.load_state_dict(through_a_file(learner.state_dict()))
     for x, y in zip(learner.act(obs), copy.act(obs), strict=True):
         np.testing.assert_array_equal(x, y)
     assert learner.update(learner.sample(replay)) == copy.update(copy.sample(replay))
@@ -242,11 +241,6 @@ def test_hyar_is_a_pursuer_method():
 
 def tiny(episodes=16, *extra):
     return load_config(None, [*TINY_TRAINING, f"training.episodes={episodes}", *HYAR_TINY, *extra])
-
-
-def comparable(rows):
-    return [(r["key"], r["episode"], r["step"], r["value"]) for r in rows
-            if not r["key"].startswith(("speed/", "time/"))]
 
 
 @pytest.fixture(scope="module")
@@ -293,37 +287,18 @@ def test_a_policy_checkpoint_holds_only_the_acting_networks_and_acts_as_the_trai
     assert "latent_low" in policy["players"]["pursuer"]["hyar"]["vae"]
     players = load_players(trainer.config, policy)
     assert players["pursuer"].replay is None
-    obs = np.random.default_rng(0).uniform(-1, 1, (5, OBS_DIM)).astype(np.float32)
-    with trainer.pursuer.separate_memory():
-        trainer.pursuer.begin(5)
-        players["pursuer"].begin(5)
-        for _ in range(3):
-            expected, got = trainer.pursuer.act(obs, deterministic=True), players["pursuer"].act(obs, deterministic=True)
-            np.testing.assert_array_equal(expected[0], got[0])
-            np.testing.assert_array_equal(expected[1], got[1])
+    assert_acts_alike(trainer.pursuer, players["pursuer"], obs_dim=OBS_DIM)
 
 
 def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(trained):
     uninterrupted, whole, _ = trained
     config = tiny()
-    first = CoTraining(config)
-    parts = MemorySink()
-    first.validate_untrained(parts)
-    for _ in range(100):  # stop between two validations, as a kill would
-        first.step()
-        if first.validation_due:
-            parts.log_metrics(first.validate())
-            first.save(parts)
+    first, parts = interrupted_run(config, steps=100)
     assert 8 <= first.episodes_done < 16 and first.pursuer.td3_updates > 0
-    resumed = CoTraining(config)
-    resumed.load_state_dict(saved_and_loaded(first.state_dict()))
-    resumed.run(parts)
+    resumed = resume(first, parts, config)
     assert comparable(parts.rows) == comparable(whole.rows)
     for name in ("actor", "critic1", "vae"):
-        for a, b in zip(getattr(uninterrupted.pursuer.hyar, name).state_dict().values(),
-                        getattr(resumed.pursuer.hyar, name).state_dict().values(), strict=True):
-            assert torch.equal(a, b), name
-
+        assert_same_parameters(getattr(uninterrupted.pursuer.hyar, name), getattr(resumed.pursuer.hyar, name))
 
 def test_the_same_seed_gives_the_same_rows(trained):
     _, whole, _ = trained

@@ -1,7 +1,6 @@
 """MultiHead PPO: the squashed Gaussian, both ratio modes by hand, acting, updates, and the pursuer in co-training."""
 
 import dataclasses
-import io
 
 import numpy as np
 import pytest
@@ -19,6 +18,12 @@ from peecctl.core.agents.replay import split_into_sequences
 from peecctl.core.methods import build_pursuer
 from peecctl.core.serialization import pack, unpack
 from peecctl.core.training import CoTraining, MemorySink
+from tests.training_checks import (
+    assert_same_parameters,
+    comparable,
+    interrupted_run,
+    resume,
+)
 
 OBS_DIM = 5
 
@@ -26,11 +31,6 @@ OBS_DIM = 5
 def mh_config(ratio="joint", log_std_init=-0.5, **changes):
     config = small_config(**changes)
     return dataclasses.replace(config, mhppo=dataclasses.replace(config.mhppo, ratio=ratio, log_std_init=log_std_init))
-
-
-def comparable(rows):
-    return [(r["key"], r["episode"], r["step"], r["value"]) for r in rows
-            if not r["key"].startswith(("speed/", "time/"))]
 
 
 # -- the squashed Gaussian and the clipped losses, by hand --------------------------------------
@@ -233,25 +233,11 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(tiny_config):
     uninterrupted = CoTraining(config)
     uninterrupted.run(whole)
 
-    first = CoTraining(config)
-    parts = MemorySink()
-    first.validate_untrained(parts)
-    for _ in range(150):  # stop between two validations, mid-rollout, as a kill would
-        first.step()
-        if first.validation_due:
-            parts.log_metrics(first.validate())
-            first.save(parts)
+    first, parts = interrupted_run(config, steps=150)  # stops mid-rollout
     assert 8 <= first.episodes_done < 24 and 0 < first.pursuer.rollout.step < first.pursuer.rollout.obs.shape[0]
-    buffer = io.BytesIO()
-    torch.save(pack(first.state_dict()), buffer)
-    buffer.seek(0)
-    resumed = CoTraining(config)
-    resumed.load_state_dict(unpack(torch.load(buffer, weights_only=True)))
-    resumed.run(parts)
+    resumed = resume(first, parts, config)
     assert comparable(parts.rows) == comparable(whole.rows)
-    for a, b in zip(uninterrupted.pursuer.mhppo.policy.parameters(), resumed.pursuer.mhppo.policy.parameters(),
-                    strict=True):
-        assert torch.equal(a, b)
+    assert_same_parameters(uninterrupted.pursuer.mhppo.policy, resumed.pursuer.mhppo.policy)
 
 
 def test_a_policy_checkpoint_holds_only_the_actor_and_acts_as_the_trained_pursuer(tiny_config):

@@ -1,6 +1,5 @@
 """P-DQN pursuer: inverted gradients, the max-over-k target, updates, acting, and co-training with it."""
 
-import io
 
 import numpy as np
 import pytest
@@ -11,6 +10,13 @@ from peecctl.core.agents.pdqn import REPLAY_ACTION_DIM, PDQNPlayer, RecurrentPDQ
 from peecctl.core.agents.replay import SequenceBatch, SequenceReplay
 from peecctl.core.serialization import pack, unpack
 from peecctl.core.training import CoTraining, MemorySink
+from tests.training_checks import (
+    assert_acts_alike,
+    assert_same_parameters,
+    comparable,
+    interrupted_run,
+    resume,
+)
 
 OBS_DIM = 6
 
@@ -298,11 +304,6 @@ def test_the_player_decays_epsilon_and_stores_k_with_both_parameters(tiny_config
     assert player.epsilon == pytest.approx(0.1)
 
 
-def _comparable(rows):
-    return [(r["key"], r["episode"], r["step"], r["value"]) for r in rows
-            if not r["key"].startswith(("speed/", "time/"))]
-
-
 def test_a_tiny_pdqn_run_trains_validates_and_logs_its_losses(tiny_config):
     trainer = CoTraining(tiny_config("method.name=pdqn", episodes=16))
     assert isinstance(trainer.pursuer, PDQNPlayer)
@@ -325,8 +326,8 @@ def test_the_same_seed_gives_the_same_rows(tiny_config):
     CoTraining(tiny_config("method.name=pdqn", episodes=8)).run(a)
     CoTraining(tiny_config("method.name=pdqn", episodes=8)).run(b)
     CoTraining(tiny_config("method.name=pdqn", "training.seed=1", episodes=8)).run(c)
-    assert _comparable(a.rows) == _comparable(b.rows)
-    assert _comparable(c.rows) != _comparable(a.rows)
+    assert comparable(a.rows) == comparable(b.rows)
+    assert comparable(c.rows) != comparable(a.rows)
 
 
 def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(tiny_config):
@@ -335,27 +336,12 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(tiny_config):
     uninterrupted = CoTraining(config)
     uninterrupted.run(whole)
 
-    first = CoTraining(config)
-    parts = MemorySink()
-    first.validate_untrained(parts)
-    for _ in range(150):  # stop between two validations, as a kill would
-        first.step()
-        if first.validation_due:
-            parts.log_metrics(first.validate())
-            first.save(parts)
+    first, parts = interrupted_run(config, steps=150)
     assert 8 <= first.episodes_done < 16 and first.pursuer.pdqn_updates > 0
-    buffer = io.BytesIO()
-    torch.save(pack(first.state_dict()), buffer)
-    buffer.seek(0)
-    resumed = CoTraining(config)
-    resumed.load_state_dict(unpack(torch.load(buffer, weights_only=True)))
-    resumed.run(parts)
-    assert _comparable(parts.rows) == _comparable(whole.rows)
-    a, b = uninterrupted.pursuer.pdqn, resumed.pursuer.pdqn
-    for x, y in zip([*a.actor.parameters(), *a.q_net.parameters()], [*b.actor.parameters(), *b.q_net.parameters()],
-                    strict=True):
-        assert torch.equal(x, y)
-
+    resumed = resume(first, parts, config)
+    assert comparable(parts.rows) == comparable(whole.rows)
+    assert_same_parameters(uninterrupted.pursuer.pdqn.actor, resumed.pursuer.pdqn.actor)
+    assert_same_parameters(uninterrupted.pursuer.pdqn.q_net, resumed.pursuer.pdqn.q_net)
 
 def test_a_policy_checkpoint_holds_the_acting_networks_and_acts_as_the_trained_pursuer(tiny_config):
     from peecctl.core.evaluation import load_players
@@ -369,12 +355,4 @@ def test_a_policy_checkpoint_holds_the_acting_networks_and_acts_as_the_trained_p
     assert set(policy["players"]["pursuer"]["pdqn"]) == {"actor", "q_net"}  # no targets, optimisers, replay
     players = load_players(config, policy)
     assert isinstance(players["pursuer"], PDQNPlayer) and players["pursuer"].replay is None
-    obs = np.random.default_rng(0).random((5, 18)).astype(np.float32)
-    with trainer.pursuer.separate_memory():
-        trainer.pursuer.begin(5)
-        players["pursuer"].begin(5)
-        for _ in range(3):
-            expected = trainer.pursuer.act(obs, deterministic=True)
-            got = players["pursuer"].act(obs, deterministic=True)
-            np.testing.assert_array_equal(expected[0], got[0])
-            np.testing.assert_array_equal(expected[1], got[1])
+    assert_acts_alike(trainer.pursuer, players["pursuer"])
