@@ -407,7 +407,9 @@ class Regression:
     """OLS fit y = intercept + slope * x (statsmodels ``OLS`` with a constant).
 
     ``p_value`` is the two-sided t-test of slope = 0. Fields are NaN, with ``reason``, when
-    the fit is undefined (fewer than 3 points, or x constant).
+    the fit is undefined (fewer than 3 points, or x constant). A y that does not vary has slope
+    0 and an undefined p (statsmodels would return a rounding-noise slope with a spurious p near
+    0), so it stays out of an FDR family.
     """
 
     slope: float
@@ -432,6 +434,8 @@ def ols(x, y) -> Regression:
         return Regression(math.nan, math.nan, math.nan, math.nan, math.nan, n, "fewer than 3 points")
     if np.all(x == x[0]):
         return Regression(math.nan, math.nan, math.nan, math.nan, math.nan, n, "x is constant")
+    if np.all(y == y[0]):
+        return Regression(0.0, float(y[0]), 0.0, math.nan, math.nan, n, "y is constant")
     fit = sm.OLS(y, sm.add_constant(x, has_constant="add")).fit()
     intercept, slope = (float(v) for v in fit.params)
     return Regression(slope, intercept, float(fit.bse[1]), float(fit.pvalues[1]), float(fit.rsquared), n)
