@@ -1,6 +1,6 @@
 """Time ``evaluate`` (the held-out set, one batch) for full-size or trained networks.
 
-    python benchmarks/eval_speed.py [--episodes 500] [--threads 2] [--amp off|bf16] [--hidden 256]
+    python benchmarks/eval_speed.py [--episodes 500] [--threads 2] [--amp off|bf16] [--hidden 256] [--no-compact]
     python benchmarks/eval_speed.py --db runs.db --run RUN      # a trained run's latest checkpoint
 
 Without --run the networks are freshly initialised at the given width; their episodes end
@@ -28,8 +28,13 @@ def main() -> None:
     parser.add_argument("--db")
     parser.add_argument("--run")
     parser.add_argument("--repeat", type=int, default=1)
+    parser.add_argument("--no-compact", action="store_true", help="keep finished episodes in the batch")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.no_compact:
+        import peecctl.core.rollout as rollout
+
+        rollout.COMPACT_MIN_LANES = 10**9
     if args.run:
         from peecctl.core.serialization import unpack
         from peecctl.core.store import Store
@@ -48,7 +53,7 @@ def main() -> None:
         tic = time.perf_counter()
         _, records = evaluate(config, state, episodes=args.episodes)
         seconds = time.perf_counter() - tic
-        print(f"episodes {args.episodes} threads {args.threads} amp {args.amp} hidden "
+        print(f"episodes {args.episodes} threads {args.threads} amp {args.amp} compact {not args.no_compact} hidden "
               f"{config.agents.pursuer.hidden_dim}: {seconds:.2f} s; steps of the batch {records['length'].max()}, "
               f"mean length {records['length'].mean():.0f}, P_win {(records['outcome'] == 'capture').mean():.3f}, "
               f"P_shot {(records['outcome'] == 'shot').mean():.3f}")

@@ -14,6 +14,10 @@ The flow is three plain calls (``peecctl report`` is a thin skin over them)::
   Mann-Whitney U, Benjamini-Hochberg over the whole table), writes one sentence per claim
   and collects the validation curves. No metric or test is computed here.
 * :func:`write_report` renders the markdown and the figures beside it.
+* An ablation experiment (runs that differ only in one ablation's switches, see
+  :mod:`peecctl.core.ablation`) gets its own section: BIAC per configuration as a bar chart,
+  the outcome and communication tables and tests between every pair of configurations
+  (:func:`ablation_summary`).
 * Figures are drawn on :class:`matplotlib.figure.Figure` objects with the Agg canvas, never
   through pyplot: no global backend is switched, so importing this module in a notebook
   leaves its inline plots alone, and no display is ever needed.
@@ -36,6 +40,12 @@ import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from peecctl.core.ablation import (
+    ABLATION_REFERENCE,
+    CONFIGURATIONS,
+    DetectedAblation,
+    detect_ablation,
+)
 from peecctl.core.config import GameConfig
 from peecctl.core.errors import RunNotFound, UsageError
 from peecctl.core.metrics import (
@@ -49,7 +59,7 @@ from peecctl.core.metrics import (
     format_metric,
     metric_spec,
 )
-from peecctl.core.stats import ALPHA, N_BOOT, compare_models, describe_comparison, format_p
+from peecctl.core.stats import ALPHA, N_BOOT, compare_models, describe_comparison, fdr_bh, format_p
 from peecctl.core.store.engine import display_url
 
 #: Validation curve keys (``validation/<metric>`` metric rows) drawn in the curves figure, in order.
@@ -61,6 +71,10 @@ MAX_TRAJECTORIES = 4
 MAX_LABEL_PARAMS = 2
 CURVES_FIGURE = "validation_curves.png"
 TRAJECTORIES_FIGURE = "trajectories.png"
+ABLATION_FIGURE = "ablation_biac.png"
+#: The ablation tables (the paper's appendix figures): outcomes, then communication.
+ABLATION_OUTCOMES = ("P_win", "P_shot", "P_timeout")
+ABLATION_COMMUNICATION = ("C_ratio", "C_gap")
 FIGURE_DPI = 120
 DEFAULT_REFERENCE_METHOD = "shadow"
 
@@ -180,6 +194,35 @@ class Report:
     source: str = ""
     title: str = "PEEC report"
     alpha: float = ALPHA
+    ablation: AblationSummary | None = None
+
+
+@dataclass
+class AblationSummary:
+    """An ablation experiment per configuration (see :mod:`peecctl.core.ablation`).
+
+    Attributes:
+        name: the ablation (``opponent-model``, ``lstm``); component: what it switches.
+        method: the pursuer's method of every run.
+        configurations: those present, in the paper's order (neither, pursuer only, evader only, both).
+        models: configuration -> the labels of its runs (one per seed).
+        metrics: configuration -> :func:`compute_metrics` of its runs' episodes pooled.
+        run_biac: configuration -> each run's own BIAC (NaN where undefined), in ``models`` order.
+        tests: every pair of configurations (a before b in the paper's order) on each of
+            ``ABLATION_OUTCOMES + ABLATION_COMMUNICATION``: the ``compare_models`` columns with
+            ``reference`` = a and ``model`` = b, p_fdr Benjamini-Hochberg over all rows (one family).
+        reference: the configuration the per-run significance table is tested against.
+    """
+
+    name: str
+    component: str
+    method: str
+    configurations: list[str]
+    models: dict[str, list[str]]
+    metrics: dict[str, dict[str, MetricValue]]
+    run_biac: dict[str, list[float]]
+    tests: pd.DataFrame
+    reference: str
 
 
 # -- choosing runs, evaluation sets, labels and the reference --------------------------------------
@@ -417,7 +460,15 @@ def build_report(
                 if shared else "; they share no evaluation set, so the comparisons are across different episodes")
         notes.append("The models were evaluated on different evaluation sets (see Models)" + hint + ".")
 
-    labels = model_labels(records, _flat_params(store, run_ids))
+    params = _flat_params(store, run_ids)
+    labels = model_labels(records, params)
+    detected = detect_ablation(records, params)
+    if detected is not None:
+        labels = ablation_labels(records, detected)
+        if reference is None:  # the configuration without the component, else the first present
+            first = detected.present()[0]
+            reference = next(label for label, r in zip(labels, records, strict=True)
+                             if detected.configurations[r["id"]] == first)
     models = []
     for record, label in zip(records, labels, strict=True):
         frame = sets[record["id"]]
@@ -446,16 +497,63 @@ def build_report(
     without = [m.label for m in models if m.label not in set(curves["model"])]
     if without:
         notes.append("No validation curve is stored for " + ", ".join(without) + ".")
+    ablation = None
+    if detected is not None:
+        ablation = ablation_summary(detected, models, episodes, ref.width, alpha=alpha, n_boot=n_boot, seed=seed)
     experiments = list(dict.fromkeys(m.experiment for m in models))
     if title is None:
         title = (f"PEEC report: experiment {experiments[0]}" if len(experiments) == 1
                  else "PEEC report: " + ", ".join(m.label for m in models))
+        if ablation is not None:
+            title += f" ({ablation.component} ablation, {ablation.method})"
     return Report(
         models=models, reference=ref, metrics=metrics, comparison=comparison,
         sentences=summary_sentences(comparison, metrics, [m.label for m in models], ref.label, alpha),
         curves=curves, episodes=episodes, eval_set=common_set, notes=notes, source=display_url(store.url),
-        title=title, alpha=alpha,
+        title=title, alpha=alpha, ablation=ablation,
     )
+
+
+def ablation_labels(runs: Sequence[Mapping[str, Any]], detected: DetectedAblation) -> list[str]:
+    """A label per run of an ablation: its configuration ("pursuer only"), with ``seed S``
+    appended when a configuration has several runs; still-colliding labels get the id's first 6 digits."""
+    configs = [detected.configurations[r["id"]] for r in runs]
+    several = any(configs.count(c) > 1 for c in configs)
+    labels = [f"{c} seed{r['seed']}" if several else c for c, r in zip(configs, runs, strict=True)]
+    return [f"{label} [{r['id'][:6]}]" if labels.count(label) > 1 else label
+            for label, r in zip(labels, runs, strict=True)]
+
+
+def ablation_summary(detected: DetectedAblation, models: Sequence[Model], episodes: Mapping[str, pd.DataFrame],
+                     width: float, *, alpha: float = ALPHA, n_boot: int = N_BOOT, seed: int = 0) -> AblationSummary:
+    """Pool each configuration's runs (seeds) and test every pair of configurations.
+
+    A configuration's metrics are those of its runs' held-out episodes together (every run
+    plays the same held-out seeds, so k seeds give k x N episodes); the tests are
+    :func:`compare_models` of each pair on the pooled per-episode values, BH-FDR corrected
+    over all pairs and metrics at once.
+    """
+    present = detected.present()
+    by_config = {c: [m for m in models if detected.configurations[m.run_id] == c] for c in present}
+    pooled = {c: pd.concat([episodes[m.label] for m in ms], ignore_index=True) for c, ms in by_config.items()}
+    metrics = {c: compute_metrics(frame, width) for c, frame in pooled.items()}
+    run_biac = {c: [compute_metrics(episodes[m.label], m.width)["BIAC"].value for m in ms]
+                for c, ms in by_config.items()}
+    names = [*ABLATION_OUTCOMES, *ABLATION_COMMUNICATION]
+    parts = []
+    for i, a in enumerate(present):
+        for b in present[i + 1:]:
+            parts.append(compare_models({a: pooled[a], b: pooled[b]}, a, names, width=width, alpha=alpha,
+                                        n_boot=n_boot, seed=seed))
+    tests = pd.concat(parts, ignore_index=True)  # detect_ablation guarantees two configurations
+    tests["p_fdr"] = fdr_bh(tests["p_raw"])
+    tests["significant"] = (tests["p_fdr"] < alpha).to_numpy(dtype=bool)
+    reference = ABLATION_REFERENCE if ABLATION_REFERENCE in present else present[0]
+    method = models[0].method
+    return AblationSummary(
+        name=detected.ablation.name, component=detected.ablation.component, method=method, configurations=present,
+        models={c: [m.label for m in ms] for c, ms in by_config.items()}, metrics=metrics, run_biac=run_biac,
+        tests=tests, reference=reference)
 
 
 def _flat_params(store, run_ids: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -608,6 +706,8 @@ def render_markdown(report: Report, figures: Mapping[str, str], skipped: Mapping
     for m in report.models:
         label = f"**{m.label}** (reference)" if m.reference else m.label
         out.append(_row([label, f"`{m.run_id}`", m.name, m.method, m.status, f"`{m.eval_set}`", str(m.episodes)]))
+    if report.ablation is not None:
+        out += ablation_lines(report, figures.get("ablation_biac"))
     out += ["", "## Table 1: outcomes, communication and efficiency", ""]
     out += table1_lines(report)
     out += ["", (
@@ -653,6 +753,59 @@ def render_markdown(report: Report, figures: Mapping[str, str], skipped: Mapping
     if report.notes:
         out += ["", "## Notes", ""] + [f"- {n}" for n in report.notes]
     return "\n".join(out) + "\n"
+
+
+def _ablation_cell(row: Mapping[str, Any]) -> str:
+    """``"**2.6e-06** (−0.148)"``: FDR p (bold when significant) and the difference a − b; "—" if untested."""
+    if not bool(row["tested"]):
+        return UNDEFINED
+    p = format_p(float(row["p_fdr"]))
+    p = f"**{p}**" if bool(row["significant"]) else p
+    return f"{p} ({float(row['difference']):+.3g})"
+
+
+def ablation_lines(report: Report, figure: str | None) -> list[str]:
+    """The ablation section: the BIAC bar chart, the outcome and communication tables per
+    configuration, and the tests between every pair of configurations."""
+    ab = report.ablation
+    seeds = {c: len(ms) for c, ms in ab.models.items()}
+    out = ["", f"## Ablation: {ab.component} ({ab.method})", "",
+           "Configurations: which player has the " + ab.component + " (neither, pursuer only, evader only, both); "
+           "each configuration's numbers pool the held-out episodes of its runs "
+           f"({', '.join(f'{c}: {n} run(s)' for c, n in seeds.items())}).", ""]
+    if figure:
+        out += [f"![BIAC per configuration]({figure})", "",
+                "BIAC (mean pursuer payoff / mean number of queries) per configuration, with its 95% interval "
+                "(delta method)" + ("; dots: the runs (seeds) one by one." if max(seeds.values()) > 1 else "."), ""]
+    header = ["Configuration", "Runs", "Episodes"]
+    out += ["### Outcomes", "", _row([*header, *ABLATION_OUTCOMES]), "|" + "---|" * (len(header) + 3)]
+    for c in ab.configurations:
+        mv = ab.metrics[c]
+        out.append(_row([c, str(seeds[c]), str(mv["P_win"].n), *(format_metric(mv[n]) for n in ABLATION_OUTCOMES)]))
+    out += ["", "### Communication", "", _row([*header, *ABLATION_COMMUNICATION, "BIAC"]),
+            "|" + "---|" * (len(header) + 3)]
+    for c in ab.configurations:
+        mv = ab.metrics[c]
+        out.append(_row([c, str(seeds[c]), str(mv["P_win"].n),
+                         *(format_metric(mv[n]) for n in (*ABLATION_COMMUNICATION, "BIAC"))]))
+    out += ["", "Mean ± 95% CI half-width over the pooled episodes; — : undefined.", "",
+            "### Tests between configurations", "",
+            _row(["Comparison (a vs b)", *ABLATION_OUTCOMES, *ABLATION_COMMUNICATION]),
+            "|" + "---|" * (1 + len(ABLATION_OUTCOMES) + len(ABLATION_COMMUNICATION))]
+    table = ab.tests.set_index(["reference", "model", "metric"])
+    for i, a in enumerate(ab.configurations):
+        for b in ab.configurations[i + 1:]:
+            cells = [_ablation_cell(table.loc[(a, b, n)]) for n in (*ABLATION_OUTCOMES, *ABLATION_COMMUNICATION)]
+            out.append(_row([f"{a} vs {b}", *cells]))
+    n_tests = int(ab.tests["tested"].sum())
+    out += ["", (
+        "FDR-corrected p-value (Benjamini-Hochberg over all "
+        f"{n_tests} tests of this table) of a two-sided Mann-Whitney U test on the pooled per-episode values "
+        "(0/1 outcome indicators for the P_ metrics) of configuration a against b; "
+        f"**bold**: p < {report.alpha:g}. In parentheses the difference of the means, a − b. — : not tested "
+        "(the metric is undefined for one side)."
+    )]
+    return out
 
 
 # -- figures ---------------------------------------------------------------------------------------
@@ -709,6 +862,36 @@ def plot_validation_curves(curves: pd.DataFrame, path: str | os.PathLike, refere
         ax.set_visible(False)
     handles, names = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, names, loc="outside lower center", ncols=min(len(models), 4), frameon=False)
+    return _save(fig, Path(path))
+
+
+def plot_ablation_biac(ablation: AblationSummary, path: str | os.PathLike) -> Path:
+    """BIAC per configuration as bars with their 95% intervals; dots for the runs when a
+    configuration has several; an undefined BIAC (no query) is written in place of its bar."""
+    configs = ablation.configurations
+    fig = Figure(figsize=(1.3 * len(configs) + 2.4, 3.6), layout="constrained")
+    ax = fig.subplots()
+    colors = _colors(list(CONFIGURATIONS))
+    x = np.arange(len(configs))
+    for i, c in enumerate(configs):
+        mv = ablation.metrics[c]["BIAC"]
+        if not mv.defined:
+            ax.text(i, 0, "undefined", ha="center", va="bottom", fontsize=8, rotation=90)
+            continue
+        err = mv.ci95 if math.isfinite(mv.ci95) else None
+        ax.bar(i, mv.value, color=colors[c], yerr=err, capsize=4, edgecolor="black", linewidth=0.6)
+        ax.annotate(f"{mv.value:.1f}", (i, mv.value), textcoords="offset points",
+                    xytext=(8, 3 if mv.value >= 0 else -10), fontsize=8)
+        runs = [v for v in ablation.run_biac.get(c, []) if math.isfinite(v)]
+        if len(ablation.run_biac.get(c, [])) > 1 and runs:
+            ax.plot(np.full(len(runs), i) + np.linspace(-0.15, 0.15, len(runs)), runs, linestyle="none",
+                    marker="o", markersize=4, color="black")
+    ax.axhline(0, color="black", linewidth=0.6)
+    ax.set_xticks(x, configs)
+    ax.set_ylabel("BIAC")
+    ax.set_xlabel(f"who has the {ablation.component}")
+    ax.set_title(f"BIAC per configuration ({ablation.method})")
+    ax.grid(axis="y", alpha=0.3)
     return _save(fig, Path(path))
 
 
@@ -830,6 +1013,8 @@ def write_report(report: Report, out_path: str | os.PathLike, trajectories: Traj
         raise UsageError(f"cannot create the figure folder {folder}: {exc.strerror or exc}") from None
     written: dict[str, Path] = {}
     skipped: dict[str, str] = {}
+    if report.ablation is not None:
+        written["ablation_biac"] = plot_ablation_biac(report.ablation, folder / ABLATION_FIGURE)
     if len(report.curves):
         written["validation_curves"] = plot_validation_curves(
             report.curves, folder / CURVES_FIGURE, reference=report.reference.label,
@@ -847,7 +1032,7 @@ def write_report(report: Report, out_path: str | os.PathLike, trajectories: Traj
                 trajs, folder / TRAJECTORIES_FIGURE, ref.width, ref.height, title=f"{ref.label}: example episodes")
         else:
             skipped["trajectories"] = f"the trajectory source returned no trajectories for run {ref.run_id}."
-    for name in (CURVES_FIGURE, TRAJECTORIES_FIGURE):  # a figure of an earlier report must not linger
+    for name in (CURVES_FIGURE, TRAJECTORIES_FIGURE, ABLATION_FIGURE):  # a figure of an earlier report must not linger
         stale = folder / name
         if stale not in written.values():
             stale.unlink(missing_ok=True)
@@ -906,16 +1091,27 @@ def report_json(report: Report, files: Sequence[str | os.PathLike] | None = None
         "sentences": [s.__dict__ for s in report.sentences],
         "notes": list(report.notes),
     }
+    if report.ablation is not None:
+        ab = report.ablation
+        data["ablation"] = {
+            "name": ab.name, "component": ab.component, "method": ab.method, "configurations": ab.configurations,
+            "reference": ab.reference, "models": ab.models, "run_biac": ab.run_biac,
+            "metrics": {c: {n: mv.as_dict() for n, mv in ab.metrics[c].items()} for c in ab.configurations},
+            "tests": ab.tests.to_dict("records"),
+        }
     if files is not None:
         paths = [Path(f) for f in files]
         data["markdown"] = str(paths[0]) if paths else None
         by_name = {p.name: str(p) for p in paths[1:]}
         data["figures"] = {"validation_curves": by_name.get(CURVES_FIGURE),
                            "trajectories": by_name.get(TRAJECTORIES_FIGURE)}
+        if report.ablation is not None:
+            data["figures"]["ablation_biac"] = by_name.get(ABLATION_FIGURE)
     return _plain(data)
 
 
 __all__ = [
+    "AblationSummary",
     "CURVE_METRICS",
     "MAX_TRAJECTORIES",
     "Model",
@@ -923,6 +1119,9 @@ __all__ = [
     "Sentence",
     "Trajectory",
     "TrajectorySource",
+    "ablation_labels",
+    "ablation_lines",
+    "ablation_summary",
     "build_report",
     "check_output",
     "check_selection",
@@ -932,6 +1131,7 @@ __all__ = [
     "figures_dir",
     "model_labels",
     "parse_run_list",
+    "plot_ablation_biac",
     "plot_trajectories",
     "plot_validation_curves",
     "render_markdown",

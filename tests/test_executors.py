@@ -1,0 +1,209 @@
+"""Sweeps (core/executors.py): tiny real jobs on spawned worker processes, the driver writing a
+real SQLite store; failures, resume and Ctrl-C exercised through the driver."""
+
+import importlib.util
+
+import pandas as pd
+import pytest
+
+from peecctl.core.config import from_dict, load_config, to_dict
+from peecctl.core.errors import UsageError
+from peecctl.core.evaluation import load_players
+from peecctl.core.executors import (
+    Executor,
+    Job,
+    LocalExecutor,
+    SweepInterrupted,
+    make_executor,
+    parse_seeds,
+    run_job,
+    run_sweep,
+    sweep_jobs,
+)
+from peecctl.core.serialization import unpack
+from peecctl.core.store import Store
+from tests.conftest import TINY_TRAINING
+
+EVAL = 4
+HAS_RAY = importlib.util.find_spec("ray") is not None
+
+
+def tiny(*extra: str, episodes: int = 4):
+    return load_config(None, [*TINY_TRAINING, f"training.episodes={episodes}", *extra])
+
+
+def tiny_jobs() -> list[Job]:
+    """Two good configurations (seeds 0 and 1 of one) and one that diverges inside the worker."""
+    good = sweep_jobs({"plain": tiny()}, [0, 1], eval_episodes=EVAL)
+    bad = sweep_jobs({"diverges": tiny("training.max_loss=1e-9", episodes=16)}, eval_episodes=EVAL)
+    return [*good, *bad]
+
+
+class InlineExecutor(Executor):
+    """run_job in this process, one at a time: the driver's logic without process start-up."""
+
+    name = "inline"
+
+    def __init__(self, interrupt_after: int | None = None):
+        self.slots = 1
+        self.calls = []
+        self.interrupt_after = interrupt_after
+
+    def submit(self, job):
+        self.calls.append(job.name)
+        return Handle(job)
+
+    def wait(self, handles, timeout):
+        if self.interrupt_after is not None and len(self.calls) > self.interrupt_after:
+            raise KeyboardInterrupt
+        return [(h, run_job(h.job, 1)) for h in handles]
+
+
+class Handle:
+    def __init__(self, job):
+        self.job = job
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    """The tiny sweep on one spawned worker: (store, jobs, summaries)."""
+    store = Store(str(tmp_path_factory.mktemp("sweep") / "runs.db"))
+    jobs = tiny_jobs()
+    with LocalExecutor(workers=1) as pool:
+        summaries = run_sweep(store, "tiny", jobs, pool, progress=False)
+    return store, jobs, summaries
+
+
+def test_each_good_job_is_a_finished_run_with_curve_checkpoint_and_episodes(swept):
+    store, jobs, summaries = swept
+    runs = store.runs(experiment="tiny").set_index("name")
+    assert sorted(runs.index) == sorted(j.name for j in jobs)
+    for job in jobs[:2]:
+        run = runs.loc[job.name]
+        assert run["status"] == "FINISHED" and run["method"] == "shadow" and run["seed"] == job.seed
+        curve = store.metrics(run["id"], key="validation/P_win")
+        assert curve["episode"].tolist() == [0, 4]  # the untrained validation, then the end of the budget
+        state = unpack(store.load_checkpoint(run["id"]))  # the latest policy checkpoint, sha256-verified
+        assert state["episodes"] == 4
+        players = load_players(from_dict(store.run(run["id"])["config"]), state)
+        assert set(players) == {"pursuer", "evader"}
+        paths = store.artifacts(run["id"])["path"].tolist()
+        assert paths == [f"{run['id']}/step-00000004.pt"]  # no resume.pt for a finished run
+        episodes = store.episodes(run["id"])
+        assert len(episodes) == EVAL and set(episodes["eval_set"]) == {f"heldout-n{EVAL}-s20240601"}
+        summary = next(s for s in summaries if s["job"] == job.name)
+        assert summary["status"] == "FINISHED" and summary["run"] == run["id"] and summary["episodes"] == 4
+
+
+def test_a_job_that_raises_is_failed_with_its_error_and_the_others_finish(swept):
+    store, jobs, summaries = swept
+    assert [s["status"] for s in summaries] == ["FINISHED", "FINISHED", "FAILED"]
+    bad = store.run(summaries[2]["run"])
+    assert bad["status"] == "FAILED" and bad["name"] == "diverges-seed0"
+    assert bad["error"].startswith("TrainingDiverged: the pursuer's") and "limit 1e-09" in bad["error"]
+    assert summaries[2]["error"].startswith("TrainingDiverged")
+    # the curve up to the failure is kept (the untrained validation at episode 0)
+    assert store.metrics(bad["id"], key="validation/P_win")["episode"].tolist() == [0]
+    assert not len(store.episodes(bad["id"]))
+
+
+def test_worker_results_equal_an_in_process_run_and_two_workers_give_the_same(swept, tmp_path):
+    store, jobs, _ = swept
+    direct = run_job(jobs[1], 1)
+    run_id = store.runs(experiment="tiny").set_index("name").loc[jobs[1].name, "id"]
+    stored = store.episodes(run_id)
+    assert stored["outcome"].tolist() == direct.episodes["outcome"].tolist()
+    assert stored["length"].tolist() == direct.episodes["length"].tolist()
+
+    other = Store(str(tmp_path / "two.db"))
+    with LocalExecutor(workers=2) as pool:
+        assert pool.threads == max(1, (__import__("os").cpu_count() or 1) // 2)
+        summaries = run_sweep(other, "tiny", jobs[:2], pool, progress=False)
+    assert [s["status"] for s in summaries] == ["FINISHED", "FINISHED"]
+    for job, summary in zip(jobs[:2], summaries, strict=True):
+        old = store.runs(experiment="tiny").set_index("name").loc[job.name, "id"]
+        a, b = store.metrics(old, key="validation/P_win"), other.metrics(summary["run"], key="validation/P_win")
+        assert a["value"].tolist() == b["value"].tolist()
+        ea, eb = store.episodes(old), other.episodes(summary["run"])
+        pd.testing.assert_series_equal(ea["pursuer_payoff"], eb["pursuer_payoff"])
+
+
+def test_resume_reruns_only_the_unfinished_jobs(tmp_path):
+    store = Store(str(tmp_path / "runs.db"))
+    jobs = sweep_jobs({"plain": tiny()}, [0, 1], eval_episodes=EVAL)
+    first = run_sweep(store, "exp", jobs[:1], InlineExecutor(), progress=False)
+    # the second job's run as an interrupted sweep leaves it
+    killed = store.create_run("shadow", config=jobs[1].peec_config(), experiment="exp", name=jobs[1].name)
+    store.end_run(killed, "KILLED", error="stopped by Ctrl-C")
+    with pytest.raises(UsageError, match="--resume"):
+        run_sweep(store, "exp", jobs, InlineExecutor(), progress=False)
+    pool = InlineExecutor()
+    summaries = run_sweep(store, "exp", jobs, pool, resume=True, progress=False)
+    assert pool.calls == [jobs[1].name]
+    assert summaries[0]["skipped"] and summaries[0]["run"] == first[0]["run"]
+    assert summaries[1]["status"] == "FINISHED" and summaries[1]["run"] != killed
+    live = store.runs(experiment="exp")
+    assert sorted(live["name"]) == sorted(j.name for j in jobs) and set(live["status"]) == {"FINISHED"}
+    assert store.run(summaries[1]["run"])["retry_of"] == killed
+    assert store.run(killed)["deleted"]
+    # nothing left to do: resume runs nothing
+    again = InlineExecutor()
+    assert [s["skipped"] for s in run_sweep(store, "exp", jobs, again, resume=True, progress=False)] == [True, True]
+    assert again.calls == []
+    # a finished job resumed with another config is refused, not silently kept
+    changed = sweep_jobs({"plain": tiny(episodes=8)}, [0], eval_episodes=EVAL)
+    with pytest.raises(UsageError, match="another config"):
+        run_sweep(store, "exp", changed, InlineExecutor(), resume=True, progress=False)
+
+
+def test_ctrl_c_leaves_the_unfinished_runs_killed(tmp_path):
+    store = Store(str(tmp_path / "runs.db"))
+    jobs = sweep_jobs({"plain": tiny()}, [0, 1], eval_episodes=EVAL)
+    with pytest.raises(SweepInterrupted) as stopped:
+        run_sweep(store, "exp", jobs, InlineExecutor(interrupt_after=0), progress=False)
+    assert [s["status"] for s in stopped.value.summaries] == ["KILLED", "PENDING"]
+    runs = store.runs(experiment="exp")
+    assert runs["status"].tolist() == ["KILLED"] and "RUNNING" not in set(runs["status"])
+    assert store.run(runs["id"].iloc[0])["error"] == "stopped by Ctrl-C"
+
+
+def test_seeds_and_job_names():
+    assert parse_seeds("0, 1,2") == [0, 1, 2] and parse_seeds(None) is None
+    for bad in ("0,x", "-1", "1,1", ""):
+        with pytest.raises(UsageError, match="--seeds"):
+            parse_seeds(bad)
+    jobs = sweep_jobs({"a": tiny(), "b": tiny("training.seed=7")}, None, eval_episodes=3)
+    assert [(j.name, j.seed, j.eval_episodes) for j in jobs] == [("a-seed0", 0, 3), ("b-seed7", 7, 3)]
+    jobs = sweep_jobs({"a": tiny()}, [2, 5])
+    assert [j.name for j in jobs] == ["a-seed2", "a-seed5"] and [j.config["training"]["seed"] for j in jobs] == [2, 5]
+    assert jobs[0].config == to_dict(tiny("training.seed=2"))
+
+
+def test_executor_options_are_checked():
+    with pytest.raises(UsageError, match="--workers"):
+        make_executor("local", workers=0)
+    with pytest.raises(UsageError, match="--address"):
+        make_executor("local", address="ray://head:10001")
+    with pytest.raises(UsageError, match="--workers"):
+        make_executor("ray", workers=2)
+    with pytest.raises(UsageError, match="local or ray"):
+        make_executor("slurm")
+    if not HAS_RAY:
+        with pytest.raises(UsageError, match=r"pip install 'peecctl\[ray\]'"):
+            make_executor("ray")
+
+
+@pytest.mark.skipif(not HAS_RAY, reason="ray is not installed (pip install 'peecctl[ray]')")
+def test_ray_executor_runs_the_same_sweep_with_the_same_rows(swept, tmp_path):
+    from peecctl.core.executors import RayExecutor
+
+    store, jobs, _ = swept
+    other = Store(str(tmp_path / "ray.db"))
+    with RayExecutor() as pool:
+        summaries = run_sweep(other, "tiny", jobs, pool, progress=False)
+    assert [s["status"] for s in summaries] == ["FINISHED", "FINISHED", "FAILED"]
+    for job, summary in zip(jobs[:2], summaries, strict=True):
+        old = store.runs(experiment="tiny").set_index("name").loc[job.name, "id"]
+        assert (store.metrics(old, key="validation/P_win")["value"].tolist()
+                == other.metrics(summary["run"], key="validation/P_win")["value"].tolist())
+        assert store.episodes(old)["outcome"].tolist() == other.episodes(summary["run"])["outcome"].tolist()
