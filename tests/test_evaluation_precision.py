@@ -1,4 +1,4 @@
-"""Evaluation in bf16 (evaluation.amp): a set of its own, same episodes, close numbers."""
+"""Evaluation in bf16 (evaluation.amp, the default) or fp32: sets of their own, same episodes, close numbers."""
 
 import numpy as np
 import pytest
@@ -16,13 +16,13 @@ def policy_state(config):
 def test_bf16_evaluation_is_its_own_set_on_the_same_seeds(tiny_config):
     config = tiny_config()
     state = policy_state(config)
-    fp32_id, fp32 = evaluate(config, state, episodes=12)
-    bf16_id, bf16 = evaluate(config, state, episodes=12, overrides=["evaluation.amp=bf16"])
-    assert fp32_id == "heldout-n12-s20240601" and bf16_id == fp32_id + "+evaluation.amp=bf16"
+    bf16_id, bf16 = evaluate(config, state, episodes=12)  # the default
+    fp32_id, fp32 = evaluate(config, state, episodes=12, overrides=["evaluation.amp=off"])
+    assert bf16_id == "heldout-n12-s20240601" and fp32_id == bf16_id + "+evaluation.amp=off"
     np.testing.assert_array_equal(fp32["seed"], bf16["seed"])
     # same start states; the policies' outputs differ only by bf16 rounding
     assert np.abs(fp32["steering_cost_pursuer"] - bf16["steering_cost_pursuer"]).max() < 0.1
-    again_id, again = evaluate(config, state, episodes=12, overrides=["evaluation.amp=bf16"])
+    again_id, again = evaluate(config, state, episodes=12)
     assert again_id == bf16_id and again["length"].tolist() == bf16["length"].tolist()
 
 

@@ -120,7 +120,7 @@ def test_worker_results_equal_an_in_process_run_and_two_workers_give_the_same(sw
         assert pool.threads == max(1, (__import__("os").cpu_count() or 1) // 2)
         summaries = run_sweep(other, "tiny", jobs[:2], pool, progress=False)
     assert [s["status"] for s in summaries] == ["FINISHED", "FINISHED"]
-    for job, summary in zip(jobs[:2], summaries, strict=True):
+    for job, summary in zip(jobs[:2], summaries[:2], strict=True):
         old = store.runs(experiment="tiny").set_index("name").loc[job.name, "id"]
         a, b = store.metrics(old, key="validation/P_win"), other.metrics(summary["run"], key="validation/P_win")
         assert a["value"].tolist() == b["value"].tolist()
@@ -202,7 +202,7 @@ def test_ray_executor_runs_the_same_sweep_with_the_same_rows(swept, tmp_path):
     with RayExecutor() as pool:
         summaries = run_sweep(other, "tiny", jobs, pool, progress=False)
     assert [s["status"] for s in summaries] == ["FINISHED", "FINISHED", "FAILED"]
-    for job, summary in zip(jobs[:2], summaries, strict=True):
+    for job, summary in zip(jobs[:2], summaries[:2], strict=True):
         old = store.runs(experiment="tiny").set_index("name").loc[job.name, "id"]
         assert (store.metrics(old, key="validation/P_win")["value"].tolist()
                 == other.metrics(summary["run"], key="validation/P_win")["value"].tolist())

@@ -256,9 +256,9 @@ class EvaluationConfig:
         ge=0,
     )
     amp: str = _field(
-        "off",
-        "precision of the networks while evaluating: off (fp32, as validation acts) or bf16 (autocast; "
-        "faster on AMX CPUs and GPUs, slightly different numbers: the evaluation set id then says +amp=bf16)",
+        "bf16",
+        "precision of the networks while evaluating: bf16 (autocast; 1.6x faster here, the updates train in bf16 "
+        "too) or off (fp32, as validation acts; the evaluation set id then says +evaluation.amp=off)",
         choices=("off", "bf16"),
     )
 
