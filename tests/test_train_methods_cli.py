@@ -64,3 +64,17 @@ def test_eval_experiment_and_report_label_every_periodic_run_by_k(cli, tmp_path)
     assert result.exit_code == 0, result.output
     text = out.read_text()
     assert "periodic k=5" in text and "periodic k=10" in text
+
+
+@pytest.mark.parametrize("method", [m for m in METHOD_NAMES if m in LEARNED_BASELINES or m == "shadow"])
+def test_every_learned_pursuer_acts_in_bf16_and_fp32_evaluation(tiny_config, method):
+    """Evaluation acts under bf16 autocast by default: every player's outputs must leave as fp32 arrays."""
+    from peecctl.core.evaluation import evaluate
+    from peecctl.core.methods import build_players
+
+    config = tiny_config(f"method.name={method}")
+    players = build_players(config, learning=False)
+    state = {"players": {role: p.policy_state_dict() for role, p in players.items()}}
+    for overrides in ([], ["evaluation.amp=off"]):
+        _, records = evaluate(config, state, episodes=4, overrides=overrides)
+        assert len(records) == 4 and records["length"].min() >= 1

@@ -182,8 +182,8 @@ class RecurrentPDQN:
         raw, self.actor_hidden = self.actor(obs[None], self.actor_hidden)
         u = raw.clamp(LOW, HIGH)
         q, self.q_hidden = self.q_net(obs[None], u, self.q_hidden)
-        k = q[0].argmax(dim=-1).cpu().numpy()
-        u = u[0].cpu().numpy()
+        k = q[0].float().argmax(dim=-1).cpu().numpy()
+        u = u[0].float().cpu().numpy()  # fp32 also under an evaluation's autocast
         lanes = len(k)
         if uniform:
             k = self.rng.integers(0, NUM_ACTIONS, size=lanes)
