@@ -276,6 +276,7 @@ def test_shooting_radius_command_stores_one_set_per_value_and_reuses_it(cli, tra
     assert len(data["regressions"]) == 8 and {r["label"] for r in data["runs"]} and len(data["runs"]) == 2
     text = out.read_text()
     assert "# Sensitivity to r_sh" in text and "heldout-n6-s20240601+game.shooting_radius=100" in text
+    assert "(nan)" not in text  # a defined fit shows its FDR p, not a missing reason
     pngs = sorted((tmp_path / "report_files").glob("*.png"))
     assert [p.name for p in pngs if "P_win" in p.name] == ["shooting_radius_P_win.png"]
     assert pngs and all(_png(p) for p in pngs) and all(f"report_files/{p.name}" in text for p in pngs)

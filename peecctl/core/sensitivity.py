@@ -263,6 +263,12 @@ class SweepResult:
     alpha: float = ALPHA
 
 
+def _reason(row) -> str | None:
+    """Why a fit is undefined, or None (a missing reason reads NaN once rows share a DataFrame)."""
+    reason = row["reason"]
+    return reason if isinstance(reason, str) and reason else None
+
+
 REGRESSION_OUTPUT = ["metric", "model", "kind", "n", "slope", "slope_se", "intercept", "r2", "p_raw", "p_fdr",
                      "significant", "reason"]
 
@@ -379,8 +385,8 @@ def sweep_markdown(result: SweepResult, figures: Mapping[str, str], source: str 
     out += [_row(header), "|" + "---|" * len(header)]
     for row in result.regressions.to_dict("records"):
         fdr = _p_cell(row["p_fdr"], bool(row["significant"]))
-        if row["reason"]:
-            fdr = f"— ({row['reason']})"
+        if _reason(row):
+            fdr = f"— ({_reason(row)})"
         out.append(_row([row["metric"], row["model"], str(row["n"]), _num(row["slope"]), _num(row["slope_se"]),
                          _num(row["r2"]), format_p(row["p_raw"]), fdr]))
     out += ["", (f"OLS with a constant, slope per unit of {param.axis_label}. P_win, C_ratio and D_comm: one point "
@@ -696,7 +702,7 @@ def uncertainty_markdown(result: UncertaintyResult, figures: Mapping[str, str], 
     header = ["Window", "points", "slope (m/step)", "SE", "R²", "p", "FDR p"]
     out += [_row(header), "|" + "---|" * len(header)]
     for row in result.trend.to_dict("records"):
-        fdr = f"— ({row['reason']})" if row["reason"] else _p_cell(row["p_fdr"], bool(row["significant"]))
+        fdr = f"— ({_reason(row)})" if _reason(row) else _p_cell(row["p_fdr"], bool(row["significant"]))
         out.append(_row([row["model"], str(row["n"]), _num(row["slope"]), _num(row["slope_se"]), _num(row["r2"]),
                          format_p(row["p_raw"]), fdr]))
     out += ["", (f"OLS of sigma on the position k = -{result.window}..-1 in the window (k = -1: the state the pursuer "
@@ -710,7 +716,7 @@ def uncertainty_markdown(result: UncertaintyResult, figures: Mapping[str, str], 
     header = ["Predictor", "steps", "slope", "SE", "R²", "p", "FDR p"]
     out += [_row(header), "|" + "---|" * len(header)]
     for row in result.error.to_dict("records"):
-        fdr = f"— ({row['reason']})" if row["reason"] else _p_cell(row["p_fdr"], bool(row["significant"]))
+        fdr = f"— ({_reason(row)})" if _reason(row) else _p_cell(row["p_fdr"], bool(row["significant"]))
         out.append(_row([row["model"], str(row["n"]), _num(row["slope"]), _num(row["slope_se"]), _num(row["r2"]),
                          format_p(row["p_raw"]), fdr]))
     out += ["", ("Error Δd_e (m): distance between the evader and the opponent model's predicted position, every "
