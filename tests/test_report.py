@@ -498,3 +498,21 @@ def test_cli_out_that_is_a_folder(cli, planted, tmp_path):
     db, _, _ = planted
     result = cli("report", "--experiment", "table1", "--out", tmp_path, "--db", db)
     assert result.exit_code == 2 and "is a folder" in result.stderr
+
+
+def test_the_default_evaluation_set_is_the_plain_held_out_one():
+    import pandas as pd
+
+    from peecctl.core.report import choose_eval_set
+
+    sets = pd.DataFrame({
+        "eval_set": ["heldout-n500-s20240601", "heldout-n500-s20240601+game.shooting_radius=25",
+                     "crossplay-n500-s20240601+evader=abc", "heldout-n500-s20240601+checkpoint=250"],
+        "episodes": [500, 500, 500, 500],
+        "written": pd.to_datetime(["2026-01-01", "2026-01-02", "2026-01-03", "2026-01-04"]),
+    })
+    assert choose_eval_set(sets) == "heldout-n500-s20240601"
+    assert choose_eval_set(sets.iloc[1:]) == "heldout-n500-s20240601+checkpoint=250"  # none plain: most recent
+    small = pd.DataFrame({"eval_set": ["heldout-n24-s1", "heldout-n500-s1+evaluation.amp=off"], "episodes": [24, 500],
+                          "written": pd.to_datetime(["2026-01-02", "2026-01-01"])})
+    assert choose_eval_set(small) == "heldout-n500-s1+evaluation.amp=off"

@@ -1,4 +1,4 @@
-"""``peecctl report``: a markdown report (Table 1, significance, curves, trajectories) from the store."""
+"""``peecctl report``: a markdown report (Table 1, significance, seeds, training dynamics, trajectories) from the store."""
 
 from __future__ import annotations
 
@@ -36,7 +36,8 @@ def report(
     db: DbOption = None,
     as_json: JsonFlag = False,
 ) -> None:
-    """Write a markdown report of the runs: Table 1, tests against the reference, a summary, figures."""
+    """Write a markdown report of the runs: Table 1, tests against the reference, a summary, the aggregate
+    over seeds, training dynamics (validation curves with learning phases, cumulative rewards), figures."""
     from peecctl.core.evaluation import replay_trajectories
     from peecctl.core.report import (
         build_report,

@@ -18,6 +18,14 @@ The flow is three plain calls (``peecctl report`` is a thin skin over them)::
   :mod:`peecctl.core.ablation`) gets its own section: BIAC per configuration as a bar chart,
   the outcome and communication tables and tests between every pair of configurations
   (:func:`ablation_summary`).
+* Training dynamics (:func:`training_dynamics`): every run's validation curves with the
+  learning phases found by :func:`find_change_points` (binary segmentation with a BIC-like
+  penalty) shaded, a table of the change points and phases, and the cumulative training
+  rewards of pursuer and evader (:func:`cumulative_rewards`) for SHADOW, periodic k=30 and
+  no-comm, as in the paper's training-dynamics figures.
+* Runs that differ only in ``training.seed`` are aggregated per configuration
+  (:func:`seed_summary`): the interquartile mean of the per-seed metrics with stratified
+  bootstrap intervals (Agarwal et al. 2021).
 * Figures are drawn on :class:`matplotlib.figure.Figure` objects with the Agg canvas, never
   through pyplot: no global backend is switched, so importing this module in a notebook
   leaves its inline plots alone, and no display is ever needed.
@@ -43,6 +51,7 @@ from matplotlib.figure import Figure
 from peecctl.core.ablation import (
     ABLATION_REFERENCE,
     CONFIGURATIONS,
+    FREE_KEYS,
     DetectedAblation,
     detect_ablation,
 )
@@ -59,7 +68,16 @@ from peecctl.core.metrics import (
     format_metric,
     metric_spec,
 )
-from peecctl.core.stats import ALPHA, N_BOOT, compare_models, describe_comparison, fdr_bh, format_p
+from peecctl.core.stats import (
+    ALPHA,
+    N_BOOT,
+    compare_models,
+    describe_comparison,
+    fdr_bh,
+    format_p,
+    iqm,
+    stratified_bootstrap_ci,
+)
 from peecctl.core.store.engine import display_url
 
 #: Validation curve keys (``validation/<metric>`` metric rows) drawn in the curves figure, in order.
@@ -77,6 +95,21 @@ ABLATION_OUTCOMES = ("P_win", "P_shot", "P_timeout")
 ABLATION_COMMUNICATION = ("C_ratio", "C_gap")
 FIGURE_DPI = 120
 DEFAULT_REFERENCE_METHOD = "shadow"
+#: Training dynamics: the change-point method's defaults (see :func:`find_change_points`).
+PHASE_MIN_POINTS = 3  # validations in the shortest phase
+PHASE_PENALTY = 1.5  # multiple of the Schwarz (BIC) penalty per change point
+PHASE_MAX_CHANGES = 8
+#: Per-run rows of the validation-curve figure (all runs stay in the tables and --json).
+MAX_CURVE_ROWS = 12
+#: Mean payoff of the training episodes finished since the previous validation (CoTraining.validate).
+REWARD_KEYS = {"pursuer": "train/pursuer_payoff", "evader": "train/evader_payoff"}
+#: The paper's cumulative-reward figure compares these (method, periodic k or None), in this order.
+REWARD_PREFERRED = (("shadow", None), ("periodic", 30), ("no-comm", None))
+MAX_REWARD_RUNS = 6
+REWARDS_FIGURE = "cumulative_rewards.png"
+#: Across seeds: the per-seed metrics aggregated by their interquartile mean.
+SEED_METRICS = ("P_win", "P_shot", "P_timeout", "C_ratio")
+SEED_CONFIDENCE = 0.95
 
 
 # -- data --------------------------------------------------------------------------------------
@@ -195,6 +228,95 @@ class Report:
     title: str = "PEEC report"
     alpha: float = ALPHA
     ablation: AblationSummary | None = None
+    dynamics: Dynamics | None = None
+    seeds: SeedSummary | None = None
+
+
+@dataclass(frozen=True)
+class ChangePoints:
+    """Change points of a (multivariate) curve found by :func:`find_change_points`.
+
+    Attributes:
+        episodes: (n,) x of the curve's points (training episodes done at each validation).
+        indices: the first point of every phase after the first (sorted); phase k is the
+            points ``[bounds[k], bounds[k + 1])`` of :meth:`bounds`.
+        metrics: the curve columns the segmentation used (constant or incomplete ones are left out).
+        bic: the criterion after 0, 1, ... accepted change points (it decreases).
+        min_size, penalty: the minimum phase length (points) and the penalty multiple used.
+    """
+
+    episodes: np.ndarray
+    indices: list[int]
+    metrics: list[str]
+    bic: list[float]
+    min_size: int = PHASE_MIN_POINTS
+    penalty: float = PHASE_PENALTY
+
+    @property
+    def change_episodes(self) -> list[float]:
+        """The episode of each change point: x of the first validation of the new phase."""
+        return [float(self.episodes[i]) for i in self.indices]
+
+    def bounds(self) -> list[int]:
+        """``[0, *indices, n]``: phase k is the points ``bounds[k]:bounds[k + 1]``."""
+        return [0, *self.indices, len(self.episodes)]
+
+
+@dataclass
+class Dynamics:
+    """The training-dynamics section: learning phases per run and cumulative training rewards.
+
+    Attributes:
+        phases: model label -> :class:`ChangePoints` of its validation curves (runs with curves).
+        phase_table: a row per (model, phase): model, run_id, phase (1, 2, ...), first_episode,
+            last_episode, validations, and the phase's mean of each ``CURVE_METRICS`` column.
+        rewards: a row per (model, validation) of the runs in ``reward_models``: model, run_id,
+            configuration (its :func:`configurations` label, shared by its seeds), episode (training episodes done), window (training episodes finished since the
+            previous row), pursuer_payoff / evader_payoff (their mean payoff over the window,
+            as stored), cumulative_pursuer / cumulative_evader (the sum of the payoffs of all
+            training episodes finished so far: the running sum of window x mean).
+        reward_models: the runs whose cumulative rewards are drawn, in order.
+        reward_configurations: run label -> its configuration label (the figure's colour and legend).
+        reward_preferred: whether those are the paper's SHADOW / periodic k=30 / no-comm runs.
+    """
+
+    phases: dict[str, ChangePoints]
+    phase_table: pd.DataFrame
+    rewards: pd.DataFrame
+    reward_models: list[str]
+    reward_configurations: dict[str, str] = field(default_factory=dict)
+    reward_preferred: bool = False
+
+
+@dataclass
+class SeedGroup:
+    """One configuration trained with several seeds (runs that differ only in ``training.seed``).
+
+    ``values[metric]`` is each run's own metric (its mean over its held-out episodes), in
+    ``runs`` order; ``iqm`` their interquartile mean; ``ci`` the stratified-bootstrap
+    percentile interval of the IQM (None with one seed).
+    """
+
+    label: str
+    method: str
+    runs: list[str]  # model labels
+    run_ids: list[str]
+    seeds: list[Any]
+    values: dict[str, list[float]]
+    iqm: dict[str, float]
+    ci: dict[str, tuple[float, float] | None]
+
+
+@dataclass
+class SeedSummary:
+    """The "Across seeds" section: a :class:`SeedGroup` per configuration, in row order."""
+
+    groups: list[SeedGroup]
+    metrics: tuple[str, ...]
+    n_boot: int
+    seed: int
+    confidence: float
+    notes: list[str]
 
 
 @dataclass
@@ -294,11 +416,24 @@ def eval_set_summary(store, run_id: str) -> pd.DataFrame:
     return frame.astype({"episodes": "int64", "written": "int64"})
 
 
+#: Parts of an evaluation set id that mark a set of another kind than the plain held-out one:
+#: a pinned parameter (sensitivity), an earlier checkpoint, another evader (cross-play).
+_SPECIAL_SET_MARKS = ("+game.", "+rewards.", "+checkpoint=", "+evader=")
+
+
+def is_plain_eval_set(eval_set: str) -> bool:
+    """True for ``heldout-nN-sS`` sets (with at most a precision suffix): the run's own policies
+    on the held-out episodes, as ``peecctl eval RUN`` writes them."""
+    return eval_set.startswith("heldout-") and not any(mark in eval_set for mark in _SPECIAL_SET_MARKS)
+
+
 def choose_eval_set(sets: pd.DataFrame) -> str | None:
-    """The set with the most episodes; on a tie, the one written last. None when there is none."""
+    """A plain held-out set before any other (pinned parameters, checkpoints, cross-play); then
+    the one with the most episodes; on a tie, the one written last. None when there is none."""
     if not len(sets):
         return None
-    best = sets.sort_values(["episodes", "written"], ascending=[False, False]).iloc[0]
+    ranked = sets.assign(_special=[not is_plain_eval_set(str(s)) for s in sets["eval_set"]])
+    best = ranked.sort_values(["_special", "episodes", "written"], ascending=[True, False, False]).iloc[0]
     return str(best["eval_set"])
 
 
@@ -408,6 +543,10 @@ def build_report(
 ) -> Report:
     """Read the runs' episodes and curves and compute everything a report shows.
 
+    Besides Table 1 and the tests: the training dynamics of every run with validation curves
+    (:func:`training_dynamics`: learning phases, cumulative rewards) and, when some runs differ
+    only in ``training.seed``, the aggregate over seeds (:func:`seed_summary`).
+
     Args:
         store: a :class:`peecctl.core.store.Store`.
         run_ids: exact run ids (see :func:`select_runs`), in row order.
@@ -416,7 +555,8 @@ def build_report(
         eval_set: the evaluation set of every run; default: per run the set with the most
             episodes (ties: the one written last), with a note when the runs' sets differ.
         alpha: FDR level of the significance marks.
-        n_boot, seed: the bootstrap intervals of the differences (see ``compare_models``).
+        n_boot, seed: the bootstrap intervals of the differences (see ``compare_models``) and
+            of the across-seeds IQMs (see :func:`seed_summary`).
 
     Raises:
         UsageError: no runs, an unknown evaluation set, a run without episodes (the message
@@ -500,6 +640,10 @@ def build_report(
     ablation = None
     if detected is not None:
         ablation = ablation_summary(detected, models, episodes, ref.width, alpha=alpha, n_boot=n_boot, seed=seed)
+    dynamics = training_dynamics(store, models, curves, params, configurations(records, params, detected))
+    seeds = seed_summary(records, params, models, metrics, detected, n_boot=n_boot, seed=seed)
+    if seeds is not None:
+        notes += seeds.notes
     experiments = list(dict.fromkeys(m.experiment for m in models))
     if title is None:
         title = (f"PEEC report: experiment {experiments[0]}" if len(experiments) == 1
@@ -510,7 +654,7 @@ def build_report(
         models=models, reference=ref, metrics=metrics, comparison=comparison,
         sentences=summary_sentences(comparison, metrics, [m.label for m in models], ref.label, alpha),
         curves=curves, episodes=episodes, eval_set=common_set, notes=notes, source=display_url(store.url),
-        title=title, alpha=alpha, ablation=ablation,
+        title=title, alpha=alpha, ablation=ablation, dynamics=dynamics, seeds=seeds,
     )
 
 
@@ -577,6 +721,296 @@ def _validation_curves(store, models: Sequence[Model]) -> pd.DataFrame:
         "metric": frame["key"].str.removeprefix(VALIDATION_PREFIX), "episode": x, "value": frame["value"],
     })
     return out.dropna(subset=["value"]).reset_index(drop=True)[columns]
+
+
+# -- training dynamics: learning phases and cumulative rewards ---------------------------------------
+
+
+def find_change_points(values, episodes=None, *, metrics: Sequence[str] | None = None,
+                       min_size: int = PHASE_MIN_POINTS, penalty: float = PHASE_PENALTY,
+                       max_changes: int = PHASE_MAX_CHANGES) -> ChangePoints:
+    """Change points in the mean of a curve: binary segmentation with a Schwarz (BIC) criterion.
+
+    Args:
+        values: (n,) one curve, or (n, d) several curves over the same points (columns, e.g.
+            P_win, P_shot, P_timeout, C_ratio, C_gap), in episode order; a DataFrame's columns
+            name the metrics.
+        episodes: (n,) x of the points (default 0..n-1).
+        metrics: names of the columns (default: the DataFrame's columns, else ``y0, y1, ...``).
+        min_size: the fewest points a phase may have.
+        penalty: multiple of the Schwarz penalty (see below); 1 is plain BIC.
+        max_changes: at most this many change points.
+
+    The model: every column is its phase's mean plus Gaussian noise whose variance is the
+    column's own, unknown and the same in every phase (so the columns' units do not matter);
+    the means of all columns change at the same points. With K change points and RSS_j the
+    residual sum of squares of column j about its phase means, the criterion is
+    ``n * sum_j log(RSS_j / n) + penalty * K * (d + 1) * log(n)`` (Yao 1988: a change point adds
+    d means and one location). Starting from one phase, binary segmentation tries every split
+    of every phase (each part at least ``min_size`` points) and accepts the one that lowers
+    the criterion most, until no split lowers it. Columns that are constant or not finite at
+    every point are left out (constant: max - min <= 1e-9 of its largest magnitude, or of 1);
+    with no column left, or fewer than ``2 * min_size`` points,
+    there is no change point. RSS_j / n is floored at 1e-6 of column j's variance, so a
+    noiseless step curve is split at its steps and no further.
+    """
+    if isinstance(values, pd.DataFrame):
+        metrics = [str(c) for c in values.columns] if metrics is None else list(metrics)
+        values = values.to_numpy(dtype=float)
+    y = np.asarray(values, dtype=float)
+    if y.ndim == 1:
+        y = y[:, None]
+    if y.ndim != 2:
+        raise UsageError(f"change points need a (n,) or (n, d) curve, got shape {np.shape(values)}")
+    n, d = y.shape
+    names = list(metrics) if metrics is not None else [f"y{j}" for j in range(d)]
+    if len(names) != d:
+        raise UsageError(f"{len(names)} metric names for {d} curve columns")
+    x = np.arange(n, dtype=float) if episodes is None else np.asarray(episodes, dtype=float).reshape(-1)
+    if len(x) != n:
+        raise UsageError(f"{len(x)} episodes for {n} curve points")
+    if not (isinstance(min_size, (int, np.integer)) and min_size >= 1):
+        raise UsageError(f"min_size must be a positive integer, got {min_size!r}")
+    if not (penalty > 0):
+        raise UsageError(f"penalty must be positive, got {penalty!r}")
+    finite = np.isfinite(y).all(axis=0)
+    if n:  # constant up to rounding (P_timeout = 1 - P_win - P_shot of two ramps, say): no information
+        z = np.where(np.isfinite(y), y, 0.0)  # columns with a NaN are dropped anyway
+        keep = finite & (z.max(axis=0) - z.min(axis=0) > 1e-9 * np.maximum(1.0, np.abs(z).max(axis=0)))
+    else:
+        keep = finite
+    used = [name for name, k in zip(names, keep, strict=True) if k]
+    y = y[:, keep]
+    d = y.shape[1]
+    if d == 0 or n < 2 * min_size:
+        return ChangePoints(x, [], used, [], int(min_size), float(penalty))
+    floor = 1e-6 * y.var(axis=0)
+    s1 = np.vstack([np.zeros(d), np.cumsum(y, axis=0)])
+    s2 = np.vstack([np.zeros(d), np.cumsum(y * y, axis=0)])
+
+    def rss(a: int, b: int) -> np.ndarray:  # per column, of points a..b-1 about their mean
+        total = s1[b] - s1[a]
+        return np.maximum((s2[b] - s2[a]) - total * total / (b - a), 0.0)
+
+    def criterion(r: np.ndarray, k: int) -> float:
+        return float(n * np.log(np.maximum(r / n, floor)).sum() + penalty * k * (d + 1) * math.log(n))
+
+    segments = [(0, n)]
+    r = rss(0, n)
+    bic = [criterion(r, 0)]
+    cuts: list[int] = []
+    while len(cuts) < max_changes:
+        best = None
+        for a, b in segments:
+            if b - a < 2 * min_size:
+                continue
+            rest = r - rss(a, b)
+            for cut in range(a + min_size, b - min_size + 1):
+                trial = rest + rss(a, cut) + rss(cut, b)
+                value = criterion(trial, len(cuts) + 1)
+                if best is None or value < best[0]:
+                    best = (value, a, cut, b, trial)
+        if best is None or best[0] >= bic[-1]:
+            break
+        value, a, cut, b, r = best
+        bic.append(value)
+        cuts.append(cut)
+        segments.remove((a, b))
+        segments += [(a, cut), (cut, b)]
+    return ChangePoints(x, sorted(cuts), used, bic, int(min_size), float(penalty))
+
+
+def _run_curve_table(curves: pd.DataFrame, label: str) -> pd.DataFrame:
+    """One run's validation curves as a table: a row per episode, a column per metric (last value wins)."""
+    part = curves[curves["model"] == label]
+    table = part.pivot_table(index="episode", columns="metric", values="value", aggfunc="last", dropna=False)
+    return table[[m for m in CURVE_METRICS if m in table.columns]].sort_index()
+
+
+def learning_phases(curves: pd.DataFrame, models: Sequence[Model], **options: Any) -> tuple[dict, pd.DataFrame]:
+    """Change points of each run's validation curves (all ``CURVE_METRICS`` columns at once) and
+    a row per phase with its episode range and the mean of every curve over its validations."""
+    phases: dict[str, ChangePoints] = {}
+    rows = []
+    for m in models:
+        table = _run_curve_table(curves, m.label)
+        if not len(table):
+            continue
+        found = find_change_points(table, table.index.to_numpy(dtype=float), **options)
+        phases[m.label] = found
+        bounds = found.bounds()
+        for k in range(len(bounds) - 1):
+            part = table.iloc[bounds[k]:bounds[k + 1]]
+            rows.append({"model": m.label, "run_id": m.run_id, "phase": k + 1,
+                         "first_episode": float(part.index[0]), "last_episode": float(part.index[-1]),
+                         "validations": len(part), **{c: float(part[c].mean()) for c in part.columns}})
+    columns = ["model", "run_id", "phase", "first_episode", "last_episode", "validations", *CURVE_METRICS]
+    return phases, pd.DataFrame(rows, columns=columns)
+
+
+def cumulative_rewards(frame: pd.DataFrame) -> pd.DataFrame:
+    """Cumulative training payoffs from one run's ``train/pursuer_payoff`` and ``train/evader_payoff`` rows.
+
+    ``frame`` has the ``Store.metrics`` columns (key, step, episode, value). Each row is the mean
+    payoff of the training episodes finished since the previous validation, logged at
+    ``episode`` = training episodes done; so the window is the episode count since the previous
+    row (the first: since 0) and the cumulative payoff the running sum of window x mean, i.e.
+    the sum of the payoffs of every training episode finished by then. Rows without an episode
+    are dropped; a second row at the same episode (a resumed run) replaces the first.
+    Returns columns episode, window, pursuer_payoff, evader_payoff, cumulative_pursuer,
+    cumulative_evader (one row per episode at which either key was logged; a missing key is NaN).
+    """
+    columns = ["episode", "window", "pursuer_payoff", "evader_payoff", "cumulative_pursuer", "cumulative_evader"]
+    out = None
+    for role, key in REWARD_KEYS.items():
+        part = frame[(frame["key"] == key) & frame["episode"].notna() & frame["value"].notna()]
+        part = part.sort_values(["episode", "step"], kind="stable").drop_duplicates("episode", keep="last")
+        episode = part["episode"].to_numpy(dtype=float)
+        window = np.diff(episode, prepend=0.0)
+        mean = part["value"].to_numpy(dtype=float)
+        series = pd.DataFrame({"episode": episode, f"window_{role}": window, f"{role}_payoff": mean,
+                               f"cumulative_{role}": np.cumsum(window * mean)})
+        out = series if out is None else out.merge(series, on="episode", how="outer")
+    out = out.sort_values("episode").reset_index(drop=True)
+    out["window"] = out["window_pursuer"].fillna(out["window_evader"])
+    return out[columns]
+
+
+def configurations(runs: Sequence[Mapping[str, Any]], params: Mapping[str, Mapping[str, Any]],
+                   detected: DetectedAblation | None = None) -> list[tuple[str, list[int]]]:
+    """The runs grouped by configuration (:func:`seed_groups`), each with a label: its
+    ablation configuration, else :func:`model_labels` of the groups' first runs with
+    ``training.seed`` left out of their configs (``shadow``, ``periodic k=30``)."""
+    groups = seed_groups(runs, params)
+    reps = [runs[g[0]] for g in groups]
+    if detected is not None:
+        labels = [detected.configurations[r["id"]] for r in reps]
+    else:
+        free = {r["id"]: {k: v for k, v in params.get(r["id"], {}).items() if k not in FREE_KEYS} for r in reps}
+        labels = model_labels(reps, free)
+    return list(zip(labels, groups, strict=True))
+
+
+def reward_models(models: Sequence[Model], params: Mapping[str, Mapping[str, Any]], have: set[str],
+                  groups: Sequence[tuple[str, Sequence[int]]]) -> tuple[list[tuple[str, list[Model]]], bool]:
+    """The configurations of the cumulative-reward figure, each with its runs that have reward
+    rows (``have``: run ids): those of SHADOW, periodic k=30 and no-comm (in that order) when any
+    is among ``models``, else every configuration in row order with the reference's first; at
+    most ``MAX_REWARD_RUNS`` configurations (all their seeds). Also returns whether the paper's
+    configurations were found."""
+    chosen = []
+    for label, rows in groups:
+        runs = [models[i] for i in rows if models[i].run_id in have]
+        if runs:
+            chosen.append((label, runs))
+
+    def rank(runs: Sequence[Model]) -> int | None:
+        m = runs[0]
+        for i, (method, k) in enumerate(REWARD_PREFERRED):
+            if m.method == method and (k is None or params.get(m.run_id, {}).get("method.k") == k):
+                return i
+        return None
+
+    preferred = [c for c in chosen if rank(c[1]) is not None]
+    if preferred:
+        chosen = sorted(preferred, key=lambda c: rank(c[1]))  # stable: row order within a rank
+    else:
+        chosen = sorted(chosen, key=lambda c: not any(m.reference for m in c[1]))
+    return chosen[:MAX_REWARD_RUNS], bool(preferred)
+
+
+def training_dynamics(store, models: Sequence[Model], curves: pd.DataFrame,
+                      params: Mapping[str, Mapping[str, Any]],
+                      groups: Sequence[tuple[str, Sequence[int]]] | None = None) -> Dynamics | None:
+    """Learning phases of every run with validation curves and the cumulative training rewards
+    of :func:`reward_models` (``groups``: :func:`configurations` of ``models``; default: one per
+    run); None when no run has curves or reward rows."""
+    phases, phase_table = learning_phases(curves, models)
+    if groups is None:
+        groups = [(m.label, [i]) for i, m in enumerate(models)]
+    frame = store.metrics([m.run_id for m in models], key=list(REWARD_KEYS.values()))
+    have = set(frame["run_id"]) if len(frame) else set()
+    chosen, preferred = reward_models(models, params, have, groups)
+    parts = []
+    for label, runs in chosen:
+        for m in runs:
+            series = cumulative_rewards(frame[frame["run_id"] == m.run_id])
+            series.insert(0, "configuration", label)
+            series.insert(0, "run_id", m.run_id)
+            series.insert(0, "model", m.label)
+            parts.append(series)
+    columns = ["model", "run_id", "configuration", "episode", "window", "pursuer_payoff", "evader_payoff",
+               "cumulative_pursuer", "cumulative_evader"]
+    rewards = pd.concat(parts, ignore_index=True)[columns] if parts else pd.DataFrame(columns=columns)
+    if not phases and not len(rewards):
+        return None
+    return Dynamics(phases=phases, phase_table=phase_table, rewards=rewards,
+                    reward_models=[m.label for _, runs in chosen for m in runs],
+                    reward_configurations={m.label: label for label, runs in chosen for m in runs},
+                    reward_preferred=preferred)
+
+
+# -- across seeds ----------------------------------------------------------------------------------
+
+
+def seed_groups(runs: Sequence[Mapping[str, Any]], params: Mapping[str, Mapping[str, Any]]) -> list[list[int]]:
+    """Row indices of runs grouped by configuration: same method and same config but for
+    ``ablation.FREE_KEYS`` (``training.seed``); groups in order of their first run. A run
+    without a stored config is a group of its own."""
+    groups: dict[Any, list[int]] = {}
+    for i, r in enumerate(runs):
+        config = params.get(r["id"], {})
+        key = (str(r["method"]), tuple(sorted((k, repr(v)) for k, v in config.items() if k not in FREE_KEYS))
+               if config else ("", r["id"]))
+        groups.setdefault(key, []).append(i)
+    return list(groups.values())
+
+
+def seed_summary(runs: Sequence[Mapping[str, Any]], params: Mapping[str, Mapping[str, Any]],
+                 models: Sequence[Model], metrics: Mapping[str, Mapping[str, MetricValue]],
+                 detected: DetectedAblation | None = None, *, n_boot: int = N_BOOT, seed: int = 0,
+                 confidence: float = SEED_CONFIDENCE, names: Sequence[str] = SEED_METRICS) -> SeedSummary | None:
+    """Aggregate each configuration over its seeds (Agarwal et al. 2021); None when no
+    configuration has runs with two different seeds.
+
+    ``runs`` (dicts with ``id``, ``method``, ``seed``) and ``models`` are in the same row order.
+    A configuration (:func:`configurations`) scores on a metric the interquartile mean
+    (:func:`stats.iqm`) of its runs' own values (each the mean over that run's held-out
+    episodes); its interval is the percentile interval of :func:`stats.stratified_bootstrap_ci`
+    over the runs (one task: the runs are resampled with replacement), with ``n_boot``
+    resamples and generator seed ``seed`` (the report's) for every cell. A metric undefined for
+    a run leaves that run out of its cell.
+    """
+    groups = configurations(runs, params, detected)
+
+    def seed_of(i: int) -> Any:
+        return params.get(runs[i]["id"], {}).get("training.seed", runs[i].get("seed"))
+
+    if not any(len({_format_param(seed_of(i)) for i in g}) >= 2 for _, g in groups):
+        return None
+    notes: list[str] = []
+    out = []
+    for label, group in groups:
+        ms = [models[i] for i in group]
+        seeds = [seed_of(i) for i in group]
+        repeated = list(dict.fromkeys(_format_param(s) for s in seeds if seeds.count(s) > 1))
+        if repeated:
+            notes.append(f"Across seeds, {label}: several runs have seed {', '.join(repeated)}; each counts as a seed.")
+        values, centre, cis = {}, {}, {}
+        for name in names:
+            vals = [metrics[m.label][name].value if metrics[m.label][name].defined else math.nan for m in ms]
+            values[name] = vals
+            finite = [v for v in vals if math.isfinite(v)]
+            if len(finite) < len(vals):
+                notes.append(f"Across seeds, {label}, {name}: undefined for {len(vals) - len(finite)} of its runs, "
+                             "left out.")
+            centre[name] = iqm(finite) if finite else math.nan
+            cis[name] = (tuple(stratified_bootstrap_ci(finite, iqm, n_boot=n_boot, confidence=confidence, seed=seed))
+                         if len(finite) >= 2 else None)
+        out.append(SeedGroup(label=label, method=ms[0].method, runs=[m.label for m in ms],
+                             run_ids=[m.run_id for m in ms], seeds=seeds, values=values, iqm=centre, ci=cis))
+    return SeedSummary(groups=out, metrics=tuple(names), n_boot=int(n_boot), seed=int(seed),
+                       confidence=float(confidence), notes=notes)
 
 
 def summary_sentences(
@@ -735,13 +1169,9 @@ def render_markdown(report: Report, figures: Mapping[str, str], skipped: Mapping
         )]
     if report.sentences:
         out += ["", "## Summary", ""] + [f"- {s.text}" for s in report.sentences]
-    out += ["", "## Validation curves", ""]
-    if figures.get("validation_curves"):
-        out += [f"![Validation curves over training episodes]({figures['validation_curves']})", "",
-                "Validation metrics of each run over training episodes (x: training episodes done; "
-                f"the thick line is {ref})."]
-    else:
-        out += ["_Skipped: " + skipped.get("validation_curves", "no validation curves are stored for these runs.") + "_"]
+    if report.seeds is not None:
+        out += seed_lines(report)
+    out += dynamics_lines(report, figures, skipped)
     out += ["", f"## Example trajectories of {ref}", ""]
     if figures.get("trajectories"):
         out += [f"![Example trajectories of {ref}]({figures['trajectories']})", "",
@@ -753,6 +1183,128 @@ def render_markdown(report: Report, figures: Mapping[str, str], skipped: Mapping
     if report.notes:
         out += ["", "## Notes", ""] + [f"- {n}" for n in report.notes]
     return "\n".join(out) + "\n"
+
+
+def _num(value: float, digits: int = 4) -> str:
+    """A number with ``digits`` significant digits ("—" when NaN); whole numbers without decimals."""
+    if value is None or not math.isfinite(value):
+        return UNDEFINED
+    if float(value).is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    return f"{value:.{digits}g}"
+
+
+def _episode(value: float) -> str:
+    return _num(value, 8)
+
+
+def _amount(value: float) -> str:
+    """A payoff sum: whole numbers with thousands separators from 1000 on, else 4 significant digits."""
+    if value is None or not math.isfinite(value):
+        return UNDEFINED
+    return f"{value:,.0f}" if abs(value) >= 1000 else f"{value:.4g}"
+
+
+def dynamics_lines(report: Report, figures: Mapping[str, str], skipped: Mapping[str, str] | None = None) -> list[str]:
+    """The training-dynamics section: validation curves with learning phases, the change points,
+    each phase's means, and the cumulative training rewards."""
+    skipped = dict(skipped or {})
+    ref = report.reference.label
+    dyn = report.dynamics
+    out = ["", "## Training dynamics", ""]
+    if figures.get("validation_curves"):
+        several = len({*report.curves["model"]}) > 1
+        shown = [m for m in (dyn.phases if dyn is not None else {})][:MAX_CURVE_ROWS]
+        out += [f"![Validation curves and learning phases over training episodes]({figures['validation_curves']})", "",
+                ("Validation metrics over training episodes (x: training episodes done at each validation). "
+                 + (f"Top row: every run, the thick line is {ref}. " if several else "")
+                 + ("Below, a row per run with its learning phases shaded (alternate grey bands, a dashed "
+                    "line at each change point)." if shown else ""))]
+        left = [m for m in (dyn.phases if dyn is not None else {})][MAX_CURVE_ROWS:]
+        if left:
+            out[-1] += f" Runs beyond the first {MAX_CURVE_ROWS} are only in the tables: {', '.join(left)}."
+    else:
+        out += ["_Skipped: " + skipped.get("validation_curves", "no validation curves are stored for these runs.") + "_"]
+    if dyn is not None and dyn.phases:
+        first = next(iter(dyn.phases.values()))
+        out += ["", "### Change points", "", _row(["Model", "Validations", "Segmented on", "Change points (episode)"]),
+                "|---|---|---|---|"]
+        for label, cp in dyn.phases.items():
+            points = ", ".join(_episode(e) for e in cp.change_episodes) or "none"
+            out.append(_row([label, str(len(cp.episodes)), ", ".join(cp.metrics) or UNDEFINED, points]))
+        out += ["", (
+            "Learning phases found from each run's validation curves by binary segmentation of their means "
+            "(P_win, P_shot, P_timeout, C_ratio and C_gap at once, each with its own noise variance; a curve "
+            "that is constant or undefined at some validation is left out): a split is kept while it lowers "
+            f"the Schwarz criterion with {first.penalty:g} × the BIC penalty per change point, every phase at least "
+            f"{first.min_size} validations long. A change point is the episode of the first validation of the new phase."
+        )]
+        out += ["", "### Learning phases", "",
+                _row(["Model", "Phase", "Episodes", "Validations", *CURVE_METRICS]), "|" + "---|" * (4 + len(CURVE_METRICS))]
+        for row in dyn.phase_table.to_dict("records"):
+            span = f"{_episode(row['first_episode'])}–{_episode(row['last_episode'])}"
+            out.append(_row([row["model"], str(row["phase"]), span, str(row["validations"]),
+                             *(_num(row[c], 3) for c in CURVE_METRICS)]))
+        out += ["", "Mean of each validation metric over the phase's validations; — : not stored or undefined."]
+    out += ["", "### Cumulative rewards", ""]
+    if figures.get("cumulative_rewards"):
+        out += [f"![Cumulative rewards of pursuer and evader over training]({figures['cumulative_rewards']})", "",
+                _row(["Model", "Training episodes", "Pursuer, cumulative", "Evader, cumulative",
+                      "Pursuer, per episode", "Evader, per episode"]), "|---|---|---|---|---|---|"]
+        for label in dyn.reward_models:
+            part = dyn.rewards[dyn.rewards["model"] == label]
+            total = float(part["window"].sum())
+            last = part.iloc[-1]
+            out.append(_row([label, _episode(total), _amount(last["cumulative_pursuer"]),
+                             _amount(last["cumulative_evader"]),
+                             _amount(last["cumulative_pursuer"] / total if total else math.nan),
+                             _amount(last["cumulative_evader"] / total if total else math.nan)]))
+        out += ["", (
+            "Cumulative payoff of (a) the pursuer and (b) the evader: the sum of the payoffs of every training "
+            "episode finished by each validation (the stored `train/pursuer_payoff` and `train/evader_payoff` "
+            "rows are the mean payoff of the episodes finished since the previous validation; each is multiplied "
+            "by that number of episodes and summed). Training episodes are played by the exploring policies. "
+            "Per episode: the final cumulative payoff / training episodes. "
+            + ("Runs: those of SHADOW, periodic k=30 and no-comm among the selected (the paper's comparison), "
+               if dyn.reward_preferred
+               else "Runs: no SHADOW, periodic k=30 or no-comm run is selected, so the first configurations with "
+                    "training payoffs, ")
+            + f"at most {MAX_REWARD_RUNS} configurations with all their seeds (one colour per configuration)."
+        )]
+    else:
+        out += ["_Skipped: " + skipped.get(
+            "cumulative_rewards", "no training payoffs (`train/pursuer_payoff`, `train/evader_payoff`) are stored "
+            "for these runs.") + "_"]
+    return out
+
+
+def seed_lines(report: Report) -> list[str]:
+    """The "Across seeds" section: IQM and stratified bootstrap interval per configuration, then each seed."""
+    sm = report.seeds
+    names = list(sm.metrics)
+    out = ["", "## Across seeds", "", _row(["Model", "Seeds", *names]), "|" + "---|" * (2 + len(names))]
+    for g in sm.groups:
+        cells = []
+        for n in names:
+            ci = g.ci[n]
+            interval = f" [{ci[0]:.3f}, {ci[1]:.3f}]" if ci is not None and all(map(math.isfinite, ci)) else ""
+            cells.append(UNDEFINED if not math.isfinite(g.iqm[n]) else f"{g.iqm[n]:.3f}{interval}")
+        out.append(_row([g.label, str(len(g.runs)), *cells]))
+    out += ["", (
+        "Per configuration (runs that differ only in `training.seed`): the interquartile mean (IQM, the mean of "
+        "the middle 50% of the per-seed values, int(0.25 n) cut from each end, so with fewer than 4 seeds it is "
+        "their mean) of each run's own value (its mean over its held-out episodes), in brackets its "
+        f"{100 * sm.confidence:g}% stratified bootstrap percentile interval ({sm.n_boot} resamples of the seeds, "
+        f"generator seed {sm.seed}; Agarwal et al. 2021, \"Deep RL at the edge of the statistical precipice\"). "
+        "No interval with one seed; with few seeds the interval is coarse (it can only take values the seeds' "
+        "resamples produce)."
+    ), "", "### Per seed", "", _row(["Model", "Seed", "Run", *names]), "|" + "---|" * (3 + len(names))]
+    for g in sm.groups:
+        for i, (seed, run_id) in enumerate(zip(g.seeds, g.run_ids, strict=True)):
+            out.append(_row([g.label, _format_param(seed), f"`{run_id}`",
+                             *(UNDEFINED if not math.isfinite(g.values[n][i]) else f"{g.values[n][i]:.3f}"
+                               for n in names)]))
+    return out
 
 
 def _ablation_cell(row: Mapping[str, Any]) -> str:
@@ -814,8 +1366,9 @@ def ablation_lines(report: Report, figure: str | None) -> list[str]:
 def _colors(labels: Sequence[str]) -> dict[str, Any]:
     from matplotlib import colormaps
 
-    palette = colormaps["tab10"]
-    return {label: palette(i % 10) for i, label in enumerate(labels)}
+    size = 10 if len(labels) <= 10 else 20  # tab20 keeps up to 20 lines apart
+    palette = colormaps[f"tab{size}"]
+    return {label: palette(i % size) for i, label in enumerate(labels)}
 
 
 def _save(fig: Figure, path: Path) -> Path:
@@ -828,13 +1381,47 @@ def _save(fig: Figure, path: Path) -> Path:
     return path
 
 
+def _draw_curves(ax, part: pd.DataFrame, models: Sequence[str], colors: Mapping[str, Any], reference: str | None,
+                 metric: str) -> None:
+    for model in models:
+        line = part[part["model"] == model].sort_values("episode")
+        if len(line):
+            ax.plot(line["episode"], line["value"], color=colors[model], label=model,
+                    linewidth=2.4 if model == reference else 1.3, marker="." if len(line) < 30 else None)
+    if metric.startswith("P_") or metric == "C_ratio":
+        ax.set_ylim(-0.03, 1.03)
+    ax.grid(alpha=0.3)
+
+
+def _shade_phases(ax, phases: ChangePoints) -> None:
+    """Alternate grey bands over the phases (each from its first validation to the next phase's)
+    and a dashed line at every change point."""
+    x = phases.episodes
+    bounds = phases.bounds()
+    for k in range(len(bounds) - 1):
+        lo = x[bounds[k]]
+        hi = x[bounds[k + 1]] if bounds[k + 1] < len(x) else x[-1]
+        if k % 2 == 0 and len(bounds) > 2:
+            ax.axvspan(lo, hi, color="0.82", alpha=0.55, linewidth=0, zorder=0)
+    for episode in phases.change_episodes:
+        ax.axvline(episode, color="0.3", linestyle="--", linewidth=0.9, zorder=1)
+
+
 def plot_validation_curves(curves: pd.DataFrame, path: str | os.PathLike, reference: str | None = None,
-                           metrics: Sequence[str] = CURVE_METRICS, models: Sequence[str] | None = None) -> Path:
-    """A panel per validation metric, a line per model, x = training episodes done; returns ``path``.
+                           metrics: Sequence[str] = CURVE_METRICS, models: Sequence[str] | None = None,
+                           phases: Mapping[str, ChangePoints] | None = None,
+                           max_rows: int = MAX_CURVE_ROWS) -> Path:
+    """Validation metrics over training episodes; returns ``path``.
 
     ``curves`` has columns model, metric, episode, value (``Report.curves``); panels are made
     only for metrics with points. ``models`` fixes the legend order and colours (default: as
     they come); the reference model's line is drawn thicker.
+
+    Without ``phases``: a panel per metric, a line per model. With ``phases`` (model ->
+    :class:`ChangePoints`, see :func:`learning_phases`): a column per metric, a top row with
+    every model's line (when there are several) and then a row per model of ``phases`` (at
+    most ``max_rows``) with its own curves and its learning phases shaded; the rows of one
+    column share their axes.
     """
     shown = [m for m in metrics if (curves["metric"] == m).any()]
     if not shown:
@@ -842,26 +1429,90 @@ def plot_validation_curves(curves: pd.DataFrame, path: str | os.PathLike, refere
     present = set(curves["model"])
     models = [m for m in (models or list(dict.fromkeys(curves["model"]))) if m in present]
     colors = _colors(models)
-    ncols = min(3, len(shown))
-    nrows = math.ceil(len(shown) / ncols)
-    fig = Figure(figsize=(4.2 * ncols, 3.2 * nrows), layout="constrained")
-    axes = fig.subplots(nrows, ncols, squeeze=False)
-    for ax, metric in zip(axes.flat, shown, strict=False):
+    if phases is None:
+        ncols = min(3, len(shown))
+        nrows = math.ceil(len(shown) / ncols)
+        fig = Figure(figsize=(4.2 * ncols, 3.2 * nrows), layout="constrained")
+        axes = fig.subplots(nrows, ncols, squeeze=False)
+        for ax, metric in zip(axes.flat, shown, strict=False):
+            _draw_curves(ax, curves[curves["metric"] == metric], models, colors, reference, metric)
+            ax.set_title(metric)
+            ax.set_xlabel("training episodes")
+        for ax in list(axes.flat)[len(shown):]:
+            ax.set_visible(False)
+        handles, names = axes.flat[0].get_legend_handles_labels()
+        fig.legend(handles, names, loc="outside lower center", ncols=min(len(models), 4), frameon=False)
+        return _save(fig, Path(path))
+    rows = [m for m in models if m in phases][:max_rows]
+    overlay = len(models) > 1 or not rows
+    nrows = int(overlay) + len(rows)
+    fig = Figure(figsize=(3.3 * len(shown) + 0.6, 2.1 * nrows + 0.9), layout="constrained")
+    axes = fig.subplots(nrows, len(shown), squeeze=False, sharex=True, sharey="col")
+    for j, metric in enumerate(shown):
         part = curves[curves["metric"] == metric]
+        if overlay:
+            _draw_curves(axes[0, j], part, models, colors, reference, metric)
+        for i, model in enumerate(rows, start=int(overlay)):
+            ax = axes[i, j]
+            _shade_phases(ax, phases[model])
+            _draw_curves(ax, part, [model], colors, None, metric)
+        axes[0, j].set_title(metric)
+        axes[-1, j].set_xlabel("training episodes")
+    if overlay:
+        axes[0, 0].set_ylabel("all runs", fontsize=9)
+    for i, model in enumerate(rows, start=int(overlay)):
+        axes[i, 0].set_ylabel(model, fontsize=9)
+        cp = phases[model]
+        bounds = cp.bounds()
+        if len(bounds) > 2:  # phase numbers over the first panel of the row
+            for k in range(len(bounds) - 1):
+                lo, hi = cp.episodes[bounds[k]], cp.episodes[min(bounds[k + 1], len(cp.episodes) - 1)]
+                axes[i, 0].text((lo + hi) / 2, 1.0, str(k + 1), transform=axes[i, 0].get_xaxis_transform(),
+                                ha="center", va="top", fontsize=8, color="0.25")
+    if overlay:
+        handles, names = axes[0, 0].get_legend_handles_labels()
+        fig.legend(handles, names, loc="outside lower center", ncols=min(len(models), 4), frameon=False)
+    return _save(fig, Path(path))
+
+
+def plot_cumulative_rewards(rewards: pd.DataFrame, path: str | os.PathLike, models: Sequence[str] | None = None,
+                            configurations: Mapping[str, str] | None = None) -> Path:
+    """Cumulative training payoff of (a) the pursuer and (b) the evader, a line per run; returns ``path``.
+
+    ``rewards`` has :attr:`Dynamics.rewards`' columns (model, episode, cumulative_pursuer,
+    cumulative_evader); every line starts at (0, 0), before any training episode. Runs of one
+    configuration (``configurations``: run label -> configuration label, e.g. the seeds of
+    SHADOW) share a colour and one legend entry, "<configuration> (n seeds)".
+    """
+    if not len(rewards):
+        raise UsageError("no cumulative rewards to plot")
+    present = set(rewards["model"])
+    models = [m for m in (models or list(dict.fromkeys(rewards["model"]))) if m in present]
+    config_of = {m: (configurations or {}).get(m, m) for m in models}
+    configs = list(dict.fromkeys(config_of.values()))
+    colors = _colors(configs)
+    counts = {c: sum(1 for m in models if config_of[m] == c) for c in configs}
+    fig = Figure(figsize=(10.0, 4.0), layout="constrained")
+    axes = fig.subplots(1, 2, squeeze=False)[0]
+    for ax, (letter, role) in zip(axes, (("a", "pursuer"), ("b", "evader")), strict=True):
+        labelled: set[str] = set()
         for model in models:
-            line = part[part["model"] == model].sort_values("episode")
-            if len(line):
-                ax.plot(line["episode"], line["value"], color=colors[model], label=model,
-                        linewidth=2.4 if model == reference else 1.3, marker="." if len(line) < 30 else None)
-        ax.set_title(metric)
+            config = config_of[model]
+            part = rewards[(rewards["model"] == model) & rewards[f"cumulative_{role}"].notna()].sort_values("episode")
+            x = np.r_[0.0, part["episode"].to_numpy(dtype=float)]
+            y = np.r_[0.0, part[f"cumulative_{role}"].to_numpy(dtype=float)]
+            name = (f"{config} ({counts[config]} seeds)" if counts[config] > 1 else config) if config not in labelled \
+                else None
+            labelled.add(config)
+            ax.plot(x, y, color=colors[config], label=name, linewidth=1.6 if counts[config] == 1 else 1.1,
+                    marker="." if len(x) < 30 else None)
+        ax.axhline(0, color="black", linewidth=0.6)
+        ax.set_title(f"({letter}) {role}")
         ax.set_xlabel("training episodes")
-        if metric.startswith("P_") or metric == "C_ratio":
-            ax.set_ylim(-0.03, 1.03)
+        ax.set_ylabel("cumulative payoff")
         ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(shown):]:
-        ax.set_visible(False)
-    handles, names = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, names, loc="outside lower center", ncols=min(len(models), 4), frameon=False)
+    handles, names = axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="outside lower center", ncols=min(len(configs), 4), frameon=False)
     return _save(fig, Path(path))
 
 
@@ -1015,10 +1666,14 @@ def write_report(report: Report, out_path: str | os.PathLike, trajectories: Traj
     skipped: dict[str, str] = {}
     if report.ablation is not None:
         written["ablation_biac"] = plot_ablation_biac(report.ablation, folder / ABLATION_FIGURE)
+    dyn = report.dynamics
     if len(report.curves):
         written["validation_curves"] = plot_validation_curves(
             report.curves, folder / CURVES_FIGURE, reference=report.reference.label,
-            models=[m.label for m in report.models])
+            models=[m.label for m in report.models], phases=dyn.phases if dyn is not None else None)
+    if dyn is not None and len(dyn.rewards):
+        written["cumulative_rewards"] = plot_cumulative_rewards(
+            dyn.rewards, folder / REWARDS_FIGURE, models=dyn.reward_models, configurations=dyn.reward_configurations)
     ref = report.reference
     if trajectories is None:
         skipped["trajectories"] = ("no trajectory source was given. The store holds no per-step positions; "
@@ -1032,7 +1687,7 @@ def write_report(report: Report, out_path: str | os.PathLike, trajectories: Traj
                 trajs, folder / TRAJECTORIES_FIGURE, ref.width, ref.height, title=f"{ref.label}: example episodes")
         else:
             skipped["trajectories"] = f"the trajectory source returned no trajectories for run {ref.run_id}."
-    for name in (CURVES_FIGURE, TRAJECTORIES_FIGURE, ABLATION_FIGURE):  # a figure of an earlier report must not linger
+    for name in (CURVES_FIGURE, TRAJECTORIES_FIGURE, ABLATION_FIGURE, REWARDS_FIGURE):  # a figure of an earlier report must not linger
         stale = folder / name
         if stale not in written.values():
             stale.unlink(missing_ok=True)
@@ -1099,6 +1754,18 @@ def report_json(report: Report, files: Sequence[str | os.PathLike] | None = None
             "metrics": {c: {n: mv.as_dict() for n, mv in ab.metrics[c].items()} for c in ab.configurations},
             "tests": ab.tests.to_dict("records"),
         }
+    if report.dynamics is not None:
+        data["dynamics"] = dynamics_json(report)
+    if report.seeds is not None:
+        sm = report.seeds
+        data["seeds"] = {
+            "metrics": list(sm.metrics), "statistic": "iqm", "interval": "stratified_bootstrap_ci",
+            "n_boot": sm.n_boot, "seed": sm.seed, "confidence": sm.confidence,
+            "groups": [{"label": g.label, "method": g.method, "runs": g.runs, "run_ids": g.run_ids,
+                        "seeds": g.seeds, "n_seeds": len(g.runs), "values": g.values, "iqm": g.iqm,
+                        "ci": {n: (list(ci) if ci is not None else None) for n, ci in g.ci.items()}}
+                       for g in sm.groups],
+        }
     if files is not None:
         paths = [Path(f) for f in files]
         data["markdown"] = str(paths[0]) if paths else None
@@ -1107,15 +1774,53 @@ def report_json(report: Report, files: Sequence[str | os.PathLike] | None = None
                            "trajectories": by_name.get(TRAJECTORIES_FIGURE)}
         if report.ablation is not None:
             data["figures"]["ablation_biac"] = by_name.get(ABLATION_FIGURE)
+        if report.dynamics is not None and len(report.dynamics.rewards):
+            data["figures"]["cumulative_rewards"] = by_name.get(REWARDS_FIGURE)
     return _plain(data)
+
+
+def dynamics_json(report: Report) -> dict:
+    """The training-dynamics numbers: per run its curves, change points and phases; the cumulative rewards."""
+    dyn = report.dynamics
+    runs = []
+    for label, cp in dyn.phases.items():
+        model = next(m for m in report.models if m.label == label)
+        table = _run_curve_table(report.curves, label)
+        runs.append({
+            "model": label, "run_id": model.run_id, "validations": len(cp.episodes), "metrics_used": cp.metrics,
+            "change_points": cp.change_episodes, "change_point_indices": list(cp.indices), "bic": cp.bic,
+            "curves": {"episode": table.index.tolist(), **{c: table[c].tolist() for c in table.columns}},
+            "phases": dyn.phase_table[dyn.phase_table["model"] == label].drop(columns=["model", "run_id"])
+            .to_dict("records"),
+        })
+    rewards = {}
+    for label in dyn.reward_models:
+        part = dyn.rewards[dyn.rewards["model"] == label]
+        rewards[label] = {"run_id": part["run_id"].iloc[0], "configuration": dyn.reward_configurations.get(label),
+                          **{c: part[c].tolist() for c in (
+            "episode", "window", "pursuer_payoff", "evader_payoff", "cumulative_pursuer", "cumulative_evader")}}
+    return {
+        "change_point_method": {"name": "binary segmentation, Schwarz criterion", "min_size": PHASE_MIN_POINTS,
+                                "penalty": PHASE_PENALTY, "max_changes": PHASE_MAX_CHANGES,
+                                "metrics": list(CURVE_METRICS)},
+        "runs": runs, "reward_models": dyn.reward_models, "reward_preferred": dyn.reward_preferred,
+        "rewards": rewards,
+    }
 
 
 __all__ = [
     "AblationSummary",
     "CURVE_METRICS",
+    "ChangePoints",
+    "Dynamics",
     "MAX_TRAJECTORIES",
     "Model",
+    "PHASE_MIN_POINTS",
+    "PHASE_PENALTY",
     "Report",
+    "SEED_METRICS",
+    "SeedGroup",
+    "SeedSummary",
     "Sentence",
     "Trajectory",
     "TrajectorySource",
@@ -1126,20 +1831,32 @@ __all__ = [
     "check_output",
     "check_selection",
     "choose_eval_set",
+    "configurations",
+    "cumulative_rewards",
+    "dynamics_json",
+    "dynamics_lines",
     "eval_set_summary",
     "example_episodes",
     "figures_dir",
+    "find_change_points",
+    "learning_phases",
     "model_labels",
     "parse_run_list",
     "plot_ablation_biac",
+    "plot_cumulative_rewards",
     "plot_trajectories",
     "plot_validation_curves",
     "render_markdown",
     "report_json",
     "resolve_reference",
+    "reward_models",
+    "seed_groups",
+    "seed_lines",
+    "seed_summary",
     "select_runs",
     "significance_lines",
     "summary_sentences",
     "table1_lines",
+    "training_dynamics",
     "write_report",
 ]
