@@ -211,6 +211,13 @@ class AgentConfig:
     reward_scale: float = _field(
         0.01, "rewards are multiplied by this inside the learners (capture 1000 -> a target of 10)", gt=0
     )
+    distance_shaping: float = _field(
+        0.0,
+        "weight k of the potential-based shaping gamma*Phi(s') - Phi(s), Phi = -k d/W for the pursuer, +k d/W "
+        "for the evader, added to the reward this player's learners see (never to payoffs or metrics; "
+        "0: SPEC's rewards only; peecctl/core/shaping.py)",
+        ge=0,
+    )
     amp: str = _field(
         "bf16",
         "autocast precision of the gradient updates: bf16 (AMX on CPU, tensor cores on CUDA) or off (fp32); acting is always fp32",

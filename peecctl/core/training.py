@@ -38,6 +38,7 @@ import torch
 
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.config import PEECConfig
+from peecctl.core.shaping import distance_shaping
 from peecctl.core.errors import PeecError
 from peecctl.core.game import CAPTURE, SHOT, TIMEOUT, PEECGame
 from peecctl.core.mediator import Mediator
@@ -163,11 +164,20 @@ class CoTraining:
 
     # -- one step ---------------------------------------------------------------------------------
 
+    def _learner_reward(self, role: str, reward: np.ndarray, d_before: np.ndarray, info) -> np.ndarray:
+        """SPEC's reward of ``role``, plus its distance shaping when configured (peecctl/core/shaping.py)."""
+        agent = getattr(self.config.agents, role)
+        if agent.distance_shaping == 0:
+            return reward
+        return reward + distance_shaping(agent.distance_shaping, agent.gamma, role, d_before, info.distance,
+                                         info.terminated, self.config.game.width)
+
     def step(self) -> None:
         """One step of every lane, then whatever learning is due."""
         tic = time.perf_counter()
         obs_p, obs_e = self.obs
         starts = self.episode_starts.copy()
+        d_before = np.hypot(*(self.game.pursuer_xy - self.game.evader_xy).T)
         step = step_players(self.game, self.mediator, self.pursuer, self.evader, obs_p, obs_e, deterministic=False)
         toc = time.perf_counter()
         self.phase_seconds["acting"] += toc - tic
@@ -176,9 +186,10 @@ class CoTraining:
         self.pursuer.record_opponent(self.game.evader_xy, info.observed, valid)
         self.evader.record_opponent(self.game.pursuer_xy, info.observed, valid)
         done_flags = (info.terminated, info.truncated, starts, valid)
-        self.pursuer.observe(obs_p, step.steer_pursuer, step.query, info.reward_pursuer, step.next_obs_pursuer,
-                             *done_flags)
-        self.evader.observe(obs_e, step.steer_evader, None, info.reward_evader, step.next_obs_evader, *done_flags)
+        reward_p, reward_e = (self._learner_reward(role, reward, d_before, info)
+                              for role, reward in (("pursuer", info.reward_pursuer), ("evader", info.reward_evader)))
+        self.pursuer.observe(obs_p, step.steer_pursuer, step.query, reward_p, step.next_obs_pursuer, *done_flags)
+        self.evader.observe(obs_e, step.steer_evader, None, reward_e, step.next_obs_evader, *done_flags)
 
         self.transitions += int(valid.sum())
         self.payoff[0] += info.reward_pursuer

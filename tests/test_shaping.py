@@ -1,0 +1,61 @@
+"""Potential-based distance shaping: hand values, the telescoping sum, and that only the learners see it."""
+
+import numpy as np
+import pytest
+
+from peecctl.core.shaping import distance_shaping
+from peecctl.core.training import CoTraining
+
+
+def test_shaping_matches_hand_values():
+    d0, d1 = np.array([500.0, 500.0, 20.0]), np.array([490.0, 510.0, 10.0])
+    terminated = np.array([False, False, True])
+    f = distance_shaping(1000.0, 0.99, "pursuer", d0, d1, terminated, 1000.0)
+    # Phi = -k d / W: -500 -> -490 (x 0.99 = -485.1): +14.9; -500 -> -504.9: -4.9; capture: Phi' = 0: +20
+    assert f == pytest.approx([14.9, -4.9, 20.0])
+    assert distance_shaping(1000.0, 0.99, "evader", d0, d1, terminated, 1000.0) == pytest.approx([-14.9, 4.9, -20.0])
+
+
+def test_the_discounted_shaping_of_an_episode_is_the_same_whatever_the_policy_does():
+    rng = np.random.default_rng(0)
+    gamma, k = 0.99, 1000.0
+    totals = []
+    for _ in range(5):
+        d = np.concatenate([[400.0], rng.uniform(10, 1400, size=49)])  # one start, 49 random moves
+        terminated = np.zeros(49, dtype=bool)
+        terminated[-1] = True
+        f = distance_shaping(k, gamma, "pursuer", d[:-1], d[1:], terminated, 1000.0)
+        totals.append(np.sum(gamma ** np.arange(49) * f))
+    # sum_t gamma^t F_t = gamma^T Phi(terminal) - Phi(s_0) = k d_0 / W for every trajectory
+    assert totals == pytest.approx([400.0] * 5)
+
+
+def _rewards_seen(trainer):
+    seen = {}
+    for role in ("pursuer", "evader"):
+        player = trainer.players[role]
+        original = player.observe
+
+        def observe(obs, steer, query, reward, *rest, _original=original, _role=role):
+            seen[_role] = np.array(reward, copy=True)
+            return _original(obs, steer, query, reward, *rest)
+
+        player.observe = observe
+    return seen
+
+
+def test_shaping_changes_only_the_rewards_the_shaped_players_learners_see(tiny_config):
+    plain = CoTraining(tiny_config(episodes=8))
+    shaped = CoTraining(tiny_config("agents.pursuer.distance_shaping=1000", episodes=8))
+    seen_plain, seen_shaped = _rewards_seen(plain), _rewards_seen(shaped)
+    d0 = np.hypot(*(shaped.game.pursuer_xy - shaped.game.evader_xy).T)
+    plain.step()
+    shaped.step()
+    d1 = np.hypot(*(shaped.game.pursuer_xy - shaped.game.evader_xy).T)
+    running = shaped.game.step_count == 1  # lanes whose episode went on (ended ones were reset)
+    assert running.sum() >= 4
+    gamma = shaped.config.agents.pursuer.gamma
+    np.testing.assert_allclose((seen_shaped["pursuer"] - seen_plain["pursuer"])[running],
+                               (d0 - gamma * d1)[running], rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(seen_shaped["evader"], seen_plain["evader"])
+    np.testing.assert_array_equal(shaped.payoff, plain.payoff)  # payoffs keep SPEC's rewards
