@@ -48,10 +48,10 @@ def test_shaping_changes_only_the_rewards_the_shaped_players_learners_see(tiny_c
     plain = CoTraining(tiny_config(episodes=8))
     shaped = CoTraining(tiny_config("agents.pursuer.distance_shaping=1000", episodes=8))
     seen_plain, seen_shaped = _rewards_seen(plain), _rewards_seen(shaped)
-    d0 = np.hypot(*(shaped.game.pursuer_xy - shaped.game.evader_xy).T)
+    d0 = shaped.game.distance()
     plain.step()
     shaped.step()
-    d1 = np.hypot(*(shaped.game.pursuer_xy - shaped.game.evader_xy).T)
+    d1 = shaped.game.distance()
     running = shaped.game.step_count == 1  # lanes whose episode went on (ended ones were reset)
     assert running.sum() >= 4
     gamma = shaped.config.agents.pursuer.gamma

@@ -38,7 +38,6 @@ import torch
 
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.config import PEECConfig
-from peecctl.core.shaping import distance_shaping
 from peecctl.core.errors import PeecError
 from peecctl.core.game import CAPTURE, SHOT, TIMEOUT, PEECGame
 from peecctl.core.mediator import Mediator
@@ -46,6 +45,7 @@ from peecctl.core.methods import build_players
 from peecctl.core.metrics import compute_metrics
 from peecctl.core.rollout import play_episodes, step_players
 from peecctl.core.seeding import TRAINING, VALIDATION, episode_seeds
+from peecctl.core.shaping import distance_shaping
 
 STATE_VERSION = 1
 
@@ -113,6 +113,7 @@ class CoTraining:
         for player in self.players.values():
             player.explore = True
         self.game = PEECGame(lanes, config.game, config.rewards)
+        self.shaping = any(agent.distance_shaping > 0 for agent in (config.agents.pursuer, config.agents.evader))
         self.mediator = Mediator(self.game)
         self.validation_seeds = episode_seeds(tc.seed, tc.validation_episodes, VALIDATION)
         # counters
@@ -164,7 +165,7 @@ class CoTraining:
 
     # -- one step ---------------------------------------------------------------------------------
 
-    def _learner_reward(self, role: str, reward: np.ndarray, d_before: np.ndarray, info) -> np.ndarray:
+    def _learner_reward(self, role: str, reward: np.ndarray, d_before: np.ndarray | None, info) -> np.ndarray:
         """SPEC's reward of ``role``, plus its distance shaping when configured (peecctl/core/shaping.py)."""
         agent = getattr(self.config.agents, role)
         if agent.distance_shaping == 0:
@@ -177,7 +178,7 @@ class CoTraining:
         tic = time.perf_counter()
         obs_p, obs_e = self.obs
         starts = self.episode_starts.copy()
-        d_before = np.hypot(*(self.game.pursuer_xy - self.game.evader_xy).T)
+        d_before = self.game.distance() if self.shaping else None  # for the distance shaping only
         step = step_players(self.game, self.mediator, self.pursuer, self.evader, obs_p, obs_e, deterministic=False)
         toc = time.perf_counter()
         self.phase_seconds["acting"] += toc - tic
@@ -186,8 +187,8 @@ class CoTraining:
         self.pursuer.record_opponent(self.game.evader_xy, info.observed, valid)
         self.evader.record_opponent(self.game.pursuer_xy, info.observed, valid)
         done_flags = (info.terminated, info.truncated, starts, valid)
-        reward_p, reward_e = (self._learner_reward(role, reward, d_before, info)
-                              for role, reward in (("pursuer", info.reward_pursuer), ("evader", info.reward_evader)))
+        reward_p = self._learner_reward("pursuer", info.reward_pursuer, d_before, info)
+        reward_e = self._learner_reward("evader", info.reward_evader, d_before, info)
         self.pursuer.observe(obs_p, step.steer_pursuer, step.query, reward_p, step.next_obs_pursuer, *done_flags)
         self.evader.observe(obs_e, step.steer_evader, None, reward_e, step.next_obs_evader, *done_flags)
 
