@@ -300,6 +300,22 @@ def test_speed_ratio_command_and_checkpoint_suffix(cli, trained):
                     "heldout-n3-s20240601+game.speed_ratio=3+checkpoint=4"}
 
 
+def test_sweep_and_uncertainty_pass_evaluation_overrides_into_the_set_ids(cli, trained):
+    db, (a, _) = trained
+    result = cli("--db", db, "sensitivity", "shooting-radius", a, "--values", "25,50", "--episodes", 3,
+                 "--set", "evaluation.query=sampled", "--json")
+    assert result.exit_code == 0, result.output
+    sets = {row["eval_set"] for row in json.loads(result.stdout)["eval_sets"]}
+    assert sets == {"heldout-n3-s20240601+evaluation.query=sampled+game.shooting_radius=25",
+                    "heldout-n3-s20240601+evaluation.query=sampled+game.shooting_radius=50"}
+    stored = Store(str(db)).episodes(a, eval_set="heldout-n3-s20240601+evaluation.query=sampled+game.shooting_radius=25")
+    assert len(stored) == 3 and (stored["shooting_radius"] == 25).all()
+    unc = cli("--db", db, "sensitivity", "uncertainty", a, "--episodes", 3, "--set", "evaluation.query=sampled",
+              "--json")
+    assert unc.exit_code == 0, unc.output
+    assert json.loads(unc.stdout)["eval_set"] == "heldout-n3-s20240601+evaluation.query=sampled"
+
+
 def test_uncertainty_command_evaluates_then_reuses(cli, trained, tmp_path):
     db, (a, _) = trained
     out = tmp_path / "sigma.md"
@@ -341,6 +357,9 @@ def test_uncertainty_refuses_a_run_without_opponent_model_before_evaluating(cli,
     (("uncertainty", "{a}", "--window", "0"), "--window"),
     (("uncertainty", "{a}", "--control", "other"), "--control"),
     (("uncertainty", "{a}", "--eval-set", "nosuchset"), "nosuchset"),
+    (("shooting-radius", "{a}", "--set", "game.shooting_radius=30"), "--values"),
+    (("speed-ratio", "{a}", "--set", "agents.pursuer.lr=1"), "evaluation.query"),
+    (("uncertainty", "{a}", "--set", "evaluation.query=often"), "evaluation.query"),
 ])
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(cli, trained, tmp_path, args, needle):
     db, (a, _) = trained

@@ -26,6 +26,7 @@ Checkpoint = Annotated[str, typer.Option("--checkpoint", help="latest, best (hig
 Force = Annotated[bool, typer.Option("--force", help="Evaluate again even when the evaluation set is stored (replaces it).")]
 Device = Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")]
 Out = Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.md", help="Write a markdown report; figures go to <stem>_files/ beside it.")]
+EvalOverrides = Annotated[list[str] | None, typer.Option("--set", help="An evaluation override as in `peecctl eval --set`, e.g. evaluation.query=sampled (repeatable).")]
 
 
 def _common_checks(episodes: int | None, eval_seed: int | None, out: Path | None) -> None:
@@ -44,7 +45,7 @@ def _announce(text: str) -> None:
 
 
 def _sweep(ctx: typer.Context, name: str, runs: list[str], values: str | None, episodes, eval_seed, checkpoint,
-           force, device, out, db, as_json) -> None:
+           force, device, out, db, as_json, overrides) -> None:
     from peecctl.commands.train import resolve_device, set_threads
     from peecctl.core.sensitivity import (
         analyze_sweep,
@@ -64,7 +65,7 @@ def _sweep(ctx: typer.Context, name: str, runs: list[str], values: str | None, e
     run_ids = [store.resolve_run(r) for r in runs]
     sweep = collect_sweep(store, run_ids, param, parsed, episodes=episodes, eval_seed=eval_seed,
                           checkpoint=checkpoint, force=force, device=device, prepare=set_threads,
-                          announce=None if as_json else _announce)
+                          announce=None if as_json else _announce, overrides=overrides or ())
     result = analyze_sweep(sweep)
     files = write_sweep_report(result, out, source=display_url(store.url)) if out is not None else []
     if as_json:
@@ -97,6 +98,7 @@ def shooting_radius(
     eval_seed: EvalSeed = None,
     checkpoint: Checkpoint = "latest",
     force: Force = False,
+    set_: EvalOverrides = None,
     device: Device = "cpu",
     out: Out = None,
     db: DbOption = None,
@@ -107,7 +109,7 @@ def shooting_radius(
     Each value's records are stored as their own evaluation set
     (heldout-n500-s20240601+game.shooting_radius=25, ...) and reused by later calls unless --force.
     """
-    _sweep(ctx, "shooting-radius", runs, values, episodes, eval_seed, checkpoint, force, device, out, db, as_json)
+    _sweep(ctx, "shooting-radius", runs, values, episodes, eval_seed, checkpoint, force, device, out, db, as_json, set_)
 
 
 @app.command("speed-ratio")
@@ -119,13 +121,14 @@ def speed_ratio(
     eval_seed: EvalSeed = None,
     checkpoint: Checkpoint = "latest",
     force: Force = False,
+    set_: EvalOverrides = None,
     device: Device = "cpu",
     out: Out = None,
     db: DbOption = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Evaluate RUNS with rho pinned at each value; regress P_win, C_ratio, D_comm and BIAC on rho."""
-    _sweep(ctx, "speed-ratio", runs, values, episodes, eval_seed, checkpoint, force, device, out, db, as_json)
+    _sweep(ctx, "speed-ratio", runs, values, episodes, eval_seed, checkpoint, force, device, out, db, as_json, set_)
 
 
 @app.command("uncertainty")
@@ -140,6 +143,7 @@ def uncertainty(
     eval_seed: EvalSeed = None,
     checkpoint: Checkpoint = "latest",
     force: Force = False,
+    set_: EvalOverrides = None,
     device: Device = "cpu",
     out: Out = None,
     db: DbOption = None,
@@ -152,6 +156,7 @@ def uncertainty(
     prediction error on sigma and on t - t0 (FDR across the two).
     """
     from peecctl.commands.train import resolve_device, set_threads
+    from peecctl.core.evaluation import evaluation_config
     from peecctl.core.sensitivity import (
         CONTROLS,
         held_out_records,
@@ -168,8 +173,8 @@ def uncertainty(
         raise UsageError(f"--control {control!r}: choose {' or '.join(CONTROLS)}")
     if seed < 0:
         raise UsageError("--seed must be >= 0")
-    if eval_set is not None and (episodes is not None or eval_seed is not None or force):
-        raise UsageError("--eval-set names stored records: drop --episodes, --eval-seed and --force")
+    if eval_set is not None and (episodes is not None or eval_seed is not None or force or set_):
+        raise UsageError("--eval-set names stored records: drop --episodes, --eval-seed, --set and --force")
     _common_checks(episodes, eval_seed, out)
     device = resolve_device(device)
     store = open_store(ctx, db)
@@ -186,8 +191,9 @@ def uncertainty(
         if not info.config.agents.pursuer.opponent_model.enabled:
             raise UsageError(f"run {run_id} ({info.label}) has no pursuer opponent model "
                              "(agents.pursuer.opponent_model.enabled = false): it predicts no sigma")
+        evaluation_config(info.config, set_ or ())  # a bad --set fails before anything is evaluated
         eval_set, records, evaluated = held_out_records(
-            store, info, (), episodes=episodes, eval_seed=eval_seed, checkpoint=checkpoint, force=force,
+            store, info, set_ or (), episodes=episodes, eval_seed=eval_seed, checkpoint=checkpoint, force=force,
             device=device, prepare=set_threads, announce=None if as_json else _announce)
     try:
         result = uncertainty_analysis(records, window=window, control=control, seed=seed)

@@ -268,6 +268,13 @@ class EvaluationConfig:
         "too) or off (fp32, as validation acts; the evaluation set id then says +evaluation.amp=off)",
         choices=("off", "bf16"),
     )
+    query: str = _field(
+        "greedy",
+        "how a Bernoulli query policy (SHADOW's PPO, MultiHead PPO) decides while evaluating: greedy (q = 1 iff "
+        "P(q = 1) > 1/2, SPEC's deterministic policies) or sampled (q ~ Bernoulli(P(q = 1)) from uniforms hashed "
+        "from the observation: the policy as it trained; the set id then says +evaluation.query=sampled)",
+        choices=("greedy", "sampled"),
+    )
 
 
 #: Every pursuer ``peecctl train`` can train (SPEC section 5); the evader is always SHADOW's.

@@ -2,7 +2,8 @@
 
 The evaluation set is N episode seeds from the "evaluation" stream of one fixed evaluation
 seed (``evaluation.seed``), a stream training and validation never draw from, all played in
-one batch with deterministic policies. Overrides of ``game.*`` / ``rewards.*`` (e.g.
+one batch with deterministic policies (``evaluation.query = sampled`` samples a Bernoulli query
+policy's q instead, from uniforms hashed from the observation). Overrides of ``game.*`` / ``rewards.*`` (e.g.
 ``game.shooting_radius=50``) pin a parameter for every episode; because each episode's
 draws are counter-based, the other draws (start states, rho) stay the same. The set's id says
 which seeds and overrides produced it, so re-running the same evaluation replaces its rows.
@@ -26,7 +27,9 @@ from peecctl.core.seeding import EVALUATION, episode_seeds
 #: Sections an evaluation may override: the game and the rewards, never the learners.
 EVALUATION_SECTIONS = ("game", "rewards")
 #: Evaluation settings an evaluation may also change (they change the numbers, so the set id names them).
-EVALUATION_KEYS = ("evaluation.amp",)
+EVALUATION_KEYS = ("evaluation.amp", "evaluation.query")
+#: The hash seed of ``evaluation.query = sampled``: the same state draws the same query in every evaluation.
+SAMPLED_QUERY_SEED = 20_240_602
 
 
 def _dotted(tree: dict, prefix: str = "") -> list[str]:
@@ -37,8 +40,13 @@ def _dotted(tree: dict, prefix: str = "") -> list[str]:
     return out
 
 
+def override_keys(text: str) -> list[str]:
+    """The dotted keys one ``--set`` override names: ``"game.dt=2"`` -> ``["game.dt"]``."""
+    return _dotted(parse_override(text))
+
+
 def evaluation_config(run_config: PEECConfig, overrides: list[str] | tuple[str, ...] = ()) -> PEECConfig:
-    """The run's config with the evaluation's ``game.*`` / ``rewards.*`` overrides applied."""
+    """The run's config with the evaluation's ``game.*`` / ``rewards.*`` / ``evaluation.*`` overrides applied."""
     config = run_config
     for text in overrides:
         tree = parse_override(text)
@@ -81,12 +89,16 @@ def evaluation_seeds(eval_seed: int, episodes: int) -> np.ndarray:
     return episode_seeds(eval_seed, episodes, EVALUATION)
 
 
-def load_players(run_config: PEECConfig, policy_state: dict, device="cpu") -> dict[str, LearningPlayer]:
+def load_players(run_config: PEECConfig, policy_state: dict, device="cpu", query: str = "greedy",
+                 ) -> dict[str, LearningPlayer]:
     """The run's pursuer (of its method) and evader, with the weights of a policy checkpoint.
-    A random-communication pursuer draws its queries from the same fixed seed every time."""
+    A random-communication pursuer draws its queries from the same fixed seed every time;
+    ``query = "sampled"`` makes a Bernoulli query policy sample its queries likewise."""
     players = build_players(run_config, device, seed=0, lanes=1, learning=False)
     for role, player in players.items():
         player.load_policy_state_dict(policy_state["players"][role])
+        if query == "sampled":
+            player.query_sampling_seed = SAMPLED_QUERY_SEED
     return players
 
 
@@ -99,7 +111,7 @@ def evaluate(run_config: PEECConfig, policy_state: dict, *, episodes: int | None
     if episodes < 1:
         raise UsageError("--episodes must be at least 1")
     config = evaluation_config(run_config, overrides)
-    players = load_players(run_config, policy_state, device)
+    players = load_players(run_config, policy_state, device, query=config.evaluation.query)
     seeds = evaluation_seeds(eval_seed, episodes)
     with acting_precision(device, config.evaluation.amp):
         records = play_episodes(config, seeds, players["pursuer"], players["evader"], deterministic=True, series=True)
@@ -111,7 +123,7 @@ def replay_positions(run_config: PEECConfig, policy_state: dict, episodes: pd.Da
     """Play stored episodes again (their seeds, with r_sh and rho pinned to the recorded
     values) with the policies that produced them, keeping every position: the policies are
     deterministic, so each replay is its stored episode step by step."""
-    players = load_players(run_config, policy_state, device)
+    players = load_players(run_config, policy_state, device, query=run_config.evaluation.query)
     pins = {"speed_ratio": episodes["speed_ratio"].to_numpy(), "shooting_radius": episodes["shooting_radius"].to_numpy()}
     return play_episodes(run_config, episodes["seed"].to_numpy(), players["pursuer"], players["evader"],
                          deterministic=True, pins=pins, positions=True)
@@ -154,6 +166,8 @@ def replay_trajectories(store, run_id: str, episodes: pd.DataFrame) -> list:
     config = from_dict(store.run(run_id)["config"])
     eval_set = str(episodes["eval_set"].iloc[0]) if "eval_set" in episodes and len(episodes) else ""
     step = int(eval_set.rsplit("+checkpoint=", 1)[1]) if "+checkpoint=" in eval_set else None
+    query = "sampled" if "+evaluation.query=sampled" in eval_set else "greedy"
+    config = from_dict({"evaluation": {"query": query}}, config)
     state = unpack(load_checkpoint(store, run_id, step=step))
     played = replay_positions(config, state, episodes.reset_index(drop=True))
     return [Trajectory(pursuer_xy=row["pursuer_xy"], evader_xy=row["evader_xy"],

@@ -221,11 +221,19 @@ class Sweep:
 
 def collect_sweep(store, run_ids: Sequence[str], param: Parameter, values: Sequence[float], *,
                   episodes: int | None = None, eval_seed: int | None = None, checkpoint: str = "latest",
-                  force: bool = False, device: str = "cpu", prepare=None, announce=None) -> Sweep:
-    """Evaluate (or reuse) every run at every value; validates everything before evaluating."""
+                  force: bool = False, device: str = "cpu", prepare=None, announce=None,
+                  overrides: Sequence[str] = ()) -> Sweep:
+    """Evaluate (or reuse) every run at every value; validates everything before evaluating.
+    ``overrides`` (``peecctl eval --set`` values, e.g. ``evaluation.query=sampled``) apply at every value."""
+    from peecctl.core.evaluation import evaluation_config, override_keys
+
+    overrides = list(overrides)
+    if any(param.key in override_keys(text) for text in overrides):
+        raise UsageError(f"--set pins {param.key}, the parameter this sweep varies: give its values with --values")
     infos = run_infos(store, list(run_ids), checkpoint)
     for info in infos:
         check_values(param, values, info.config)
+        evaluation_config(info.config, overrides)  # a bad --set fails here, before anything is evaluated
     notes = []
     for info in infos:
         low, high = training_range(param, info.config)
@@ -239,7 +247,7 @@ def collect_sweep(store, run_ids: Sequence[str], param: Parameter, values: Seque
         parts = []
         for value in values:
             eval_set, records, evaluated = held_out_records(
-                store, info, [override(param, value)], episodes=episodes, eval_seed=eval_seed,
+                store, info, [*overrides, override(param, value)], episodes=episodes, eval_seed=eval_seed,
                 checkpoint=checkpoint, force=force, device=device, prepare=prepare, announce=announce)
             recorded = pd.to_numeric(records[param.column], errors="coerce").to_numpy(dtype=float)
             if len(records) and not np.allclose(recorded, value):

@@ -78,6 +78,7 @@ from peecctl.core.agents.ppo import (
     bernoulli_log_prob,
     clipped_policy_loss,
     masked_mean,
+    query_decision,
 )
 from peecctl.core.agents.replay import EpisodeSequences
 from peecctl.core.config import AgentConfig, PEECConfig
@@ -213,13 +214,14 @@ class MultiHeadPPO(RecurrentPPO):
                 logp_q.cpu().numpy(), logp_u.cpu().numpy(), value[0, :, 0].float().cpu().numpy())
 
     @torch.no_grad()
-    def decide(self, obs) -> tuple[np.ndarray, np.ndarray]:
-        """Deterministic (u = tanh(mean) (B,) float32, q = [logit > 0] (B,) int64) from the actor
-        alone: the critic is not run and its memory does not advance."""
+    def decide(self, obs, uniforms: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(u = tanh(mean) (B,) float32, q (B,) int64) from the actor alone: the critic is not run
+        and its memory does not advance. q is greedy, [logit > 0], or with ``uniforms`` sampled
+        (:func:`~peecctl.core.agents.ppo.query_decision`); the steering is the mean either way."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)[None]
         logit, mean, policy_hidden = self.policy(x, self.hidden[0])
         self.hidden = (policy_hidden, self.hidden[1])
-        return torch.tanh(mean[0].float()).cpu().numpy(), (logit[0] > 0).cpu().numpy().astype(np.int64)
+        return torch.tanh(mean[0].float()).cpu().numpy(), query_decision(logit[0], uniforms)
 
     def new_rollout(self, steps: int | None = None) -> MultiHeadRollout:
         """An empty rollout of ``steps`` (default ``ppo.rollout_steps``) that starts from the current memory."""
@@ -302,7 +304,7 @@ class MultiHeadPPOPlayer(LearningPlayer):
 
     def act(self, obs: np.ndarray, deterministic: bool):
         if not (self.explore and not deterministic):  # validation and evaluation: the actor alone
-            return self.mhppo.decide(obs)
+            return self.mhppo.decide(obs, self.query_uniforms(obs))
         steer, q, pre, logp_q, logp_u, value = self.mhppo.act(obs, deterministic=False)
         self._last_act = (q, pre, logp_q, logp_u, value)
         return steer, q

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from peecctl.core.agents.opponent_model import OpponentModel
+from peecctl.core.agents.rules import observation_uniforms
 from peecctl.core.config import AgentConfig, PEECConfig
 from peecctl.core.mediator import OpponentEstimate
 
@@ -49,6 +50,7 @@ class LearningPlayer:
         if self.agent.opponent_model.enabled:
             self.opponent_model = OpponentModel(self.agent, config.game, device, seed=opponent_model_seed, lanes=lanes)
         self.explore = False  # training sets True: exploration noise, sampled actions, warm-up
+        self.query_sampling_seed: int | None = None  # set: a Bernoulli query policy samples q when not exploring
         self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
         self.transitions = 0  # valid transitions observed so far (all lanes)
         self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates
@@ -88,6 +90,11 @@ class LearningPlayer:
 
     def act(self, obs: np.ndarray, deterministic: bool):
         raise NotImplementedError
+
+    def query_uniforms(self, obs: np.ndarray) -> np.ndarray | None:
+        """The uniforms a sampled evaluation query draws q ~ Bernoulli(P(q = 1)) from (hashed from
+        the observation and :attr:`query_sampling_seed`), or None: greedy queries (SPEC)."""
+        return None if self.query_sampling_seed is None else observation_uniforms(obs, self.query_sampling_seed)
 
     # -- training hooks ---------------------------------------------------------------------------
 

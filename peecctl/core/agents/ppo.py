@@ -68,6 +68,16 @@ def bernoulli_log_prob(logits: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     return q * F.logsigmoid(logits) + (1.0 - q) * F.logsigmoid(-logits)
 
 
+def query_decision(logits: torch.Tensor, uniforms: np.ndarray | None = None) -> np.ndarray:
+    """The evaluation's query (B,) int64 from Bernoulli logits (B,): greedy q = [P(q = 1) > 1/2]
+    without ``uniforms`` (SPEC's deterministic policies), sampled q = [u < P(q = 1)] with them
+    (``evaluation.query = sampled``: the policy as it acted in training)."""
+    if uniforms is None:
+        return (logits > 0).cpu().numpy().astype(np.int64)
+    p = torch.sigmoid(logits.float()).cpu().numpy()
+    return (np.asarray(uniforms) < p).astype(np.int64)
+
+
 def bernoulli_entropy(logits: torch.Tensor) -> torch.Tensor:
     p = torch.sigmoid(logits)
     return -(p * F.logsigmoid(logits) + (1.0 - p) * F.logsigmoid(-logits))
@@ -239,13 +249,13 @@ class RecurrentPPO:
         return q.cpu().numpy().astype(np.int64), logp.float().cpu().numpy(), value[0, :, 0].float().cpu().numpy()
 
     @torch.no_grad()
-    def decide(self, obs) -> np.ndarray:
-        """The deterministic query q = [P(q = 1) > 1/2] (B,) int64 from the policy alone, for
-        evaluation: the value net is not run and its memory does not advance."""
+    def decide(self, obs, uniforms: np.ndarray | None = None) -> np.ndarray:
+        """The query (B,) int64 from the policy alone, for evaluation (:func:`query_decision`):
+        the value net is not run and its memory does not advance."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)[None]
         logits, policy_hidden = self.policy(x, self.hidden[0])
         self.hidden = (policy_hidden, self.hidden[1])
-        return (logits[0, :, 0] > 0).cpu().numpy().astype(np.int64)
+        return query_decision(logits[0, :, 0], uniforms)
 
     @torch.no_grad()
     def value(self, obs) -> np.ndarray:

@@ -28,6 +28,17 @@ def shot_probability(obs: np.ndarray, game: GameConfig) -> np.ndarray:
     return np.exp2(-np.hypot(dx, dy) / r_sh)
 
 
+def observation_uniforms(obs: np.ndarray, seed: int) -> np.ndarray:
+    """One uniform in [0, 1) per observation row (B, obs_dim) -> (B,) float64: a splitmix64 hash
+    of ``seed`` and the row's float32 bits. A counter-based draw keyed on the state: it depends on
+    neither the batch nor the draws before it, so the same state always draws the same uniform."""
+    bits = np.ascontiguousarray(obs, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    key = np.full(len(obs), seed, dtype=np.uint64)
+    for column in bits.T:
+        key = splitmix64(key ^ column)
+    return episode_uniforms(key, 0)
+
+
 class NoCommunication:
     """q = 0 always."""
 
@@ -73,11 +84,7 @@ class RandomCommunication(NoCommunication):
         self.seed = seed
 
     def uniforms(self, obs: np.ndarray) -> np.ndarray:
-        bits = np.ascontiguousarray(obs, dtype=np.float32).view(np.uint32).astype(np.uint64)
-        key = np.full(len(obs), self.seed, dtype=np.uint64)
-        for column in bits.T:
-            key = splitmix64(key ^ column)
-        return episode_uniforms(key, 0)
+        return observation_uniforms(obs, self.seed)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         p_query = 1.0 - shot_probability(obs, self.game)

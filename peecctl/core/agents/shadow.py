@@ -67,7 +67,7 @@ class ShadowPlayer(LearningPlayer):
         if self.query is None:
             return steer, np.asarray(self.query_rule(obs), dtype=np.int64)
         if not explore:  # validation and evaluation: the policy alone, no value net
-            return steer, self.query.decide(obs)
+            return steer, self.query.decide(obs, self.query_uniforms(obs))
         query, logp, value = self.query.act(obs, deterministic=False)
         self._last_query = (query, logp, value)
         return steer, query
