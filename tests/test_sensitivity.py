@@ -19,6 +19,7 @@ from peecctl.core.sensitivity import (
     Sweep,
     analyze_sweep,
     control_steps,
+    first_queries,
     parse_values,
     sigma_windows,
     uncertainty_analysis,
@@ -204,6 +205,42 @@ def test_sigma_windows_align_position_minus_one_with_the_state_the_pursuer_decid
     assert anchor not in (0, 25) and control["sigma"].tolist() == list(range(max(anchor - 5, 0), anchor))
 
 
+def burst_episodes(n: int = 30) -> pd.DataFrame:
+    """Episodes of 300 steps whose sigma grows 10 m a step from 0 after every query (a sawtooth);
+    queries come in bursts of three, 3 steps apart, plus one lone query."""
+    rows = []
+    for i in range(n):
+        start = 60 + i
+        queries = [start, start + 3, start + 6, 200]
+        sigma = np.zeros(300, dtype=np.float32)
+        last = 0
+        for t in range(300):  # sigma_pursuer[t]: the state of step t + 1
+            if t in queries:
+                last = t + 1
+            sigma[t] = 10.0 * (t + 1 - last)
+        rows.append({"seed": i, "outcome": "timeout", "length": 300, "queries": 4, "query_steps": queries,
+                     "sigma_pursuer": sigma, "extra": None})
+    return pd.DataFrame(rows)
+
+
+def test_first_queries_anchor_only_the_first_query_of_each_burst():
+    assert first_queries([60, 63, 66, 200], 20) == [60, 200]
+    assert first_queries([10, 31, 52], 20) == [10, 31, 52] and first_queries([], 20) == []
+    episodes = burst_episodes()
+    every = sigma_windows(episodes, window=WINDOW, control="quiet", seed=0)
+    first = sigma_windows(episodes, window=WINDOW, control="quiet", seed=0, queries="first")
+    assert every.loc[every["kind"] == QUERY, ["episode", "anchor"]].drop_duplicates().shape[0] == 4 * 30
+    anchors = first.loc[first["kind"] == QUERY].groupby("episode")["anchor"].unique()
+    assert all(sorted(a) == [60 + i, 200] for i, a in anchors.items())
+    # before a first query sigma only grows (10 m a step); the burst's later queries pull the pooled slope down
+    slope = uncertainty_analysis(episodes.assign(extra=[{"estimate_error_pursuer": [1.0] * 300,
+                                                         "elapsed": [1.0] * 300}] * 30),
+                                 window=WINDOW, queries="first").trend.set_index("model")
+    assert slope.loc[QUERY, "slope"] == pytest.approx(10.0)
+    with pytest.raises(UsageError, match="--queries"):
+        sigma_windows(episodes, queries="some")
+
+
 def test_control_steps_quiet_and_generic():
     rng = np.random.default_rng(0)
     quiet = control_steps(200, [50, 120], 20, "quiet", rng, 100)
@@ -357,6 +394,7 @@ def test_uncertainty_refuses_a_run_without_opponent_model_before_evaluating(cli,
     (("uncertainty", "{a}", "--window", "0"), "--window"),
     (("uncertainty", "{a}", "--control", "other"), "--control"),
     (("uncertainty", "{a}", "--eval-set", "nosuchset"), "nosuchset"),
+    (("uncertainty", "{a}", "--queries", "some"), "--queries"),
     (("shooting-radius", "{a}", "--set", "game.shooting_radius=30"), "--values"),
     (("speed-ratio", "{a}", "--set", "agents.pursuer.lr=1"), "evaluation.query"),
     (("uncertainty", "{a}", "--set", "evaluation.query=often"), "evaluation.query"),

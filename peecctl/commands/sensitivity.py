@@ -137,6 +137,7 @@ def uncertainty(
     run: Annotated[str, typer.Argument(metavar="RUN", help="The run: its id, a unique prefix, or its name.")],
     window: Annotated[int, typer.Option("--window", help="Steps before each query / control step.")] = 20,
     control: Annotated[str, typer.Option("--control", help="Control steps: quiet (no query within --window steps either side) or generic (any step without a query).")] = "quiet",
+    queries: Annotated[str, typer.Option("--queries", help="Query windows: all (every query) or first (the first query of each burst: no query in the --window steps before it).")] = "all",
     seed: Annotated[int, typer.Option("--seed", help="Seed of the control-step draw.")] = 0,
     eval_set: Annotated[str | None, typer.Option("--eval-set", metavar="ID", help="Analyse this stored evaluation set instead of the held-out one.")] = None,
     episodes: Episodes = None,
@@ -159,6 +160,7 @@ def uncertainty(
     from peecctl.core.evaluation import evaluation_config
     from peecctl.core.sensitivity import (
         CONTROLS,
+        QUERY_ANCHORS,
         held_out_records,
         run_infos,
         uncertainty_analysis,
@@ -171,6 +173,8 @@ def uncertainty(
         raise UsageError("--window must be at least 1 step")
     if control not in CONTROLS:
         raise UsageError(f"--control {control!r}: choose {' or '.join(CONTROLS)}")
+    if queries not in QUERY_ANCHORS:
+        raise UsageError(f"--queries {queries!r}: choose {' or '.join(QUERY_ANCHORS)}")
     if seed < 0:
         raise UsageError("--seed must be >= 0")
     if eval_set is not None and (episodes is not None or eval_seed is not None or force or set_):
@@ -196,7 +200,7 @@ def uncertainty(
             store, info, set_ or (), episodes=episodes, eval_seed=eval_seed, checkpoint=checkpoint, force=force,
             device=device, prepare=set_threads, announce=None if as_json else _announce)
     try:
-        result = uncertainty_analysis(records, window=window, control=control, seed=seed)
+        result = uncertainty_analysis(records, window=window, control=control, seed=seed, queries=queries)
     except UsageError as exc:
         raise UsageError(f"run {run_id} ({info.label}): {exc}") from None
     result.info, result.eval_set = info, eval_set

@@ -442,6 +442,8 @@ def sweep_json(result: SweepResult, files: Sequence[Path] = ()) -> dict:
 # -- uncertainty -----------------------------------------------------------------------------------
 
 CONTROLS = ("quiet", "generic")
+#: Which queries anchor a window: every query, or only the first of a burst (no query in the window before it).
+QUERY_ANCHORS = ("all", "first")
 QUERY, CONTROL = "before query", "before control"
 
 
@@ -486,7 +488,18 @@ def control_steps(length: int, queries: Sequence[int], window: int, control: str
     return np.sort(rng.choice(candidates, size=min(count, len(candidates)), replace=False))
 
 
-def sigma_windows(episodes: pd.DataFrame, window: int = 20, control: str = "quiet", seed: int = 0) -> pd.DataFrame:
+def first_queries(queries: Sequence[int], window: int) -> list[int]:
+    """The queries with no other query in the ``window`` steps before them (the first of each burst)."""
+    out, previous = [], None
+    for q in sorted(queries):
+        if previous is None or q - previous > window:
+            out.append(q)
+        previous = q
+    return out
+
+
+def sigma_windows(episodes: pd.DataFrame, window: int = 20, control: str = "quiet", seed: int = 0,
+                  queries: str = "all") -> pd.DataFrame:
     """The pursuer's sigma over the ``window`` steps before each query and each control step.
 
     ``sigma_pursuer[i]`` is the sigma the pursuer saw in its state at step i + 1 (SPEC: the
@@ -496,13 +509,17 @@ def sigma_windows(episodes: pd.DataFrame, window: int = 20, control: str = "quie
     k = -window the one window - 1 steps earlier. Positions before step 1 are left out (partial
     windows at the start). Control steps are drawn per episode, as many as the episode has
     queries with a window (see :func:`control_steps`), from ``numpy.random.default_rng([seed,
-    episode seed])``: the same records and seed give the same controls.
+    episode seed])``: the same records and seed give the same controls. ``queries = "first"``
+    anchors only the first query of each burst (:func:`first_queries`), so that a window does not
+    hold the sigma = 0 states right after the burst's earlier queries.
 
     Returns columns kind (``"before query"`` | ``"before control"``), episode (row of
     ``episodes``), anchor (step s), position (k), sigma (m).
     """
     if not isinstance(window, (int, np.integer)) or window < 1:
         raise UsageError(f"--window must be a positive number of steps, got {window!r}")
+    if queries not in QUERY_ANCHORS:
+        raise UsageError(f"--queries {queries!r}: choose {' or '.join(QUERY_ANCHORS)}")
     sigmas = _pursuer_sigma(episodes)
     rows: dict[str, list] = {"kind": [], "episode": [], "anchor": [], "position": [], "sigma": []}
     offsets = np.arange(-window, 0)
@@ -520,13 +537,13 @@ def sigma_windows(episodes: pd.DataFrame, window: int = 20, control: str = "quie
     frame = episodes.reset_index(drop=True)
     for row, record in enumerate(frame.itertuples(index=False)):
         sigma = sigmas[row]
-        queries = [int(q) for q in _series(record.query_steps, "query_steps", row)]
-        anchored = [q for q in queries if q >= 1]
+        asked = [int(q) for q in _series(record.query_steps, "query_steps", row)]
+        anchored = [q for q in (first_queries(asked, window) if queries == "first" else asked) if q >= 1]
         for q in anchored:
             add(QUERY, row, q, sigma)
         episode_seed = int(record.seed) if hasattr(record, "seed") and pd.notna(record.seed) else row
         rng = np.random.default_rng([seed, episode_seed & 0xFFFFFFFFFFFFFFFF, row])
-        for c in control_steps(int(record.length), queries, window, control, rng, len(anchored)):
+        for c in control_steps(int(record.length), asked, window, control, rng, len(anchored)):
             add(CONTROL, row, int(c), sigma)
     out = pd.DataFrame(rows)
     return out[np.isfinite(out["sigma"].to_numpy(dtype=float))].reset_index(drop=True)
@@ -587,16 +604,17 @@ class UncertaintyResult:
     alpha: float = ALPHA
     info: RunInfo | None = None
     eval_set: str | None = None
+    queries: str = "all"
 
 
 def uncertainty_analysis(episodes: pd.DataFrame, *, window: int = 20, control: str = "quiet", seed: int = 0,
-                         alpha: float = ALPHA) -> UncertaintyResult:
+                         alpha: float = ALPHA, queries: str = "all") -> UncertaintyResult:
     """Sigma before queries vs before control steps, its trend, and prediction error on sigma and t - t0."""
     if control not in CONTROLS:
         raise UsageError(f"--control {control!r}: choose {' or '.join(CONTROLS)}")
     if not len(episodes):
         raise UsageError("no episodes to analyse")
-    windows = sigma_windows(episodes, window, control, seed)
+    windows = sigma_windows(episodes, window, control, seed, queries)
     trend = regress_models({kind: (windows.loc[windows["kind"] == kind, "position"].to_numpy(dtype=float),
                                    windows.loc[windows["kind"] == kind, "sigma"].to_numpy(dtype=float))
                             for kind in (QUERY, CONTROL)}, alpha=alpha)
@@ -615,7 +633,7 @@ def uncertainty_analysis(episodes: pd.DataFrame, *, window: int = 20, control: s
         "steps": len(points),
     }
     return UncertaintyResult(window, control, seed, windows, _profile(windows, window), trend, points, error,
-                             correlation, counts, alpha)
+                             correlation, counts, alpha, queries=queries)
 
 
 def plot_sigma_profile(result: UncertaintyResult, path: str | os.PathLike) -> Path:
@@ -704,7 +722,9 @@ def uncertainty_markdown(result: UncertaintyResult, figures: Mapping[str, str], 
     c = result.counts
     out += [f"{c['episodes']} held-out episodes{where}" + (f" from `{source}`" if source else "")
             + f": {c['queries']} queries, {c['query_windows']} query windows, {c['control_windows']} "
-            f"control windows ({result.control} controls, seed {result.seed}), {c['steps']} steps. "
+            f"control windows ({result.control} controls, seed {result.seed}; "
+            + ("every query anchors a window" if result.queries == "all" else "only the first query of each burst "
+               "anchors a window") + f"), {c['steps']} steps. "
             "Generated by `peecctl sensitivity uncertainty`.", ""]
     out += [f"## sigma over the {result.window} steps before an event", ""]
     header = ["Window", "points", "slope (m/step)", "SE", "R²", "p", "FDR p"]
@@ -750,7 +770,8 @@ def write_uncertainty_report(result: UncertaintyResult, out_path: str | os.PathL
 def uncertainty_json(result: UncertaintyResult, files: Sequence[Path] = ()) -> dict:
     return {
         "run": result.info.run_id if result.info else None, "label": result.info.label if result.info else None,
-        "eval_set": result.eval_set, "window": result.window, "control": result.control, "seed": result.seed,
+        "eval_set": result.eval_set, "window": result.window, "control": result.control, "queries": result.queries,
+        "seed": result.seed,
         "counts": result.counts, "trend": result.trend.to_dict("records"),
         "error": result.error.to_dict("records"), "sigma_elapsed_correlation": result.correlation,
         "profile": result.profile.to_dict("records"), "files": [str(f) for f in files],
