@@ -327,22 +327,24 @@ def test_shooting_radius_command_stores_one_set_per_value_and_reuses_it(cli, tra
     assert second["regressions"] == data["regressions"]  # reused records, same numbers
 
 
+def sweep_sets(cli, db, *args) -> set[str]:
+    """The evaluation set ids a `peecctl sensitivity` sweep reports (it must succeed)."""
+    result = cli("--db", db, "sensitivity", *args, "--json")
+    assert result.exit_code == 0, result.output
+    return {row["eval_set"] for row in json.loads(result.stdout)["eval_sets"]}
+
+
 def test_speed_ratio_command_and_checkpoint_suffix(cli, trained):
     db, (a, _) = trained
-    result = cli("--db", db, "sensitivity", "speed-ratio", a, "--values", "1,3", "--episodes", 3,
-                 "--checkpoint", "4", "--json")
-    assert result.exit_code == 0, result.output
-    sets = {row["eval_set"] for row in json.loads(result.stdout)["eval_sets"]}
+    sets = sweep_sets(cli, db, "speed-ratio", a, "--values", "1,3", "--episodes", 3, "--checkpoint", "4")
     assert sets == {"heldout-n3-s20240601+game.speed_ratio=1+checkpoint=4",
                     "heldout-n3-s20240601+game.speed_ratio=3+checkpoint=4"}
 
 
 def test_sweep_and_uncertainty_pass_evaluation_overrides_into_the_set_ids(cli, trained):
     db, (a, _) = trained
-    result = cli("--db", db, "sensitivity", "shooting-radius", a, "--values", "25,50", "--episodes", 3,
-                 "--set", "evaluation.query=sampled", "--json")
-    assert result.exit_code == 0, result.output
-    sets = {row["eval_set"] for row in json.loads(result.stdout)["eval_sets"]}
+    sets = sweep_sets(cli, db, "shooting-radius", a, "--values", "25,50", "--episodes", 3,
+                      "--set", "evaluation.query=sampled")
     assert sets == {"heldout-n3-s20240601+evaluation.query=sampled+game.shooting_radius=25",
                     "heldout-n3-s20240601+evaluation.query=sampled+game.shooting_radius=50"}
     stored = Store(str(db)).episodes(a, eval_set="heldout-n3-s20240601+evaluation.query=sampled+game.shooting_radius=25")
