@@ -18,6 +18,7 @@ from peecctl.core.executors import (
     parse_seeds,
     run_job,
     run_sweep,
+    running_text,
     sweep_jobs,
 )
 from peecctl.core.serialization import unpack
@@ -165,6 +166,25 @@ def test_ctrl_c_leaves_the_unfinished_runs_killed(tmp_path):
     runs = store.runs(experiment="exp")
     assert runs["status"].tolist() == ["KILLED"] and "RUNNING" not in set(runs["status"])
     assert store.run(runs["id"].iloc[0])["error"] == "stopped by Ctrl-C"
+
+
+def test_a_local_worker_reports_the_episodes_its_job_has_trained():
+    import time
+
+    (job,) = sweep_jobs({"plain": tiny(episodes=12)}, eval_episodes=EVAL)
+    with LocalExecutor(workers=1) as pool:
+        handle = pool.submit(job)
+        (_, result), = pool.wait([handle], timeout=300)
+        assert result.ok, result.error
+        reported: dict[str, int] = {}
+        deadline = time.monotonic() + 10
+        while reported.get(job.name) != result.episodes_trained and time.monotonic() < deadline:
+            reported.update(pool.progress())  # the queue's last items may trail the result
+            time.sleep(0.05)
+    assert result.episodes_trained >= 12 and reported == {job.name: result.episodes_trained}
+    assert pool.progress() == {}  # closed with the pool
+    text = running_text([job], {job.name: 8})
+    assert text == "plain-seed0 8/12 episodes" and running_text([job], {}) == ""
 
 
 def test_seeds_and_job_names():

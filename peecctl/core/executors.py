@@ -32,6 +32,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
+import queue as queue_module
 import signal
 import threading
 import time
@@ -125,16 +126,47 @@ def _describe(exc: BaseException) -> str:
     return f"{head}\n\n{tb[-_ERROR_CHARS:]}"
 
 
+#: In a local worker process: the queue :func:`run_job` reports (job name, episodes trained) to.
+_PROGRESS: Any = None
+
+
+def _init_worker(progress) -> None:
+    """A local worker's initializer: ignore Ctrl-C (the driver decides) and keep the progress queue."""
+    global _PROGRESS
+    _ignore_sigint()
+    _PROGRESS = progress
+
+
+def _reporting_sink(name: str):
+    """A ``MemorySink`` that also puts (name, episodes trained) on the worker's progress queue
+    whenever training logs rows (every validation and training summary), if there is a queue."""
+    from peecctl.core.training import MemorySink
+
+    class ReportingSink(MemorySink):
+        def log_metrics(self, rows) -> int:
+            rows = list(rows)
+            episodes = [int(r["episode"]) for r in rows if r.get("episode") is not None]
+            if episodes and _PROGRESS is not None:
+                try:
+                    _PROGRESS.put_nowait((name, max(episodes)))
+                except Exception:  # progress is a courtesy: never fail a job for it
+                    pass
+            return super().log_metrics(rows)
+
+    return ReportingSink()
+
+
 def run_job(job: Job, torch_threads: int = 1) -> JobResult:
     """Co-train ``job``'s config, evaluate its final policies on the held-out set; never raises
-    (an exception becomes ``JobResult.error``, with what was computed before it)."""
+    (an exception becomes ``JobResult.error``, with what was computed before it). In a local
+    worker it also reports the episodes trained so far to the driver (see :class:`LocalExecutor`)."""
     import torch
 
     from peecctl.core.evaluation import evaluate
-    from peecctl.core.training import CoTraining, MemorySink
+    from peecctl.core.training import CoTraining
 
     tic = time.perf_counter()
-    sink = MemorySink()
+    sink = _reporting_sink(job.name)
     result = JobResult(name=job.name)
     trainer = None
     try:
@@ -214,6 +246,10 @@ class Executor:
     def stop(self) -> None:
         """Stop every job now (Ctrl-C): nothing more comes back."""
 
+    def progress(self) -> dict[str, int]:
+        """Episodes trained so far by the running jobs that reported since the last call, by job name."""
+        return {}
+
     def close(self) -> None:
         pass
 
@@ -227,7 +263,8 @@ class LocalExecutor(Executor):
     """``workers`` processes of this machine (``ProcessPoolExecutor``, "spawn" start method).
 
     Each worker runs torch on ``threads`` threads, default ``max(1, cores // workers)``, so the
-    workers together use the machine's cores without fighting over them.
+    workers together use the machine's cores without fighting over them. The workers report
+    the episodes each job has trained through a queue (:meth:`progress`), for the display.
     """
 
     name = "local"
@@ -240,15 +277,29 @@ class LocalExecutor(Executor):
         self.slots = self.workers = workers
         self.threads = max(1, cores // workers) if threads is None else int(threads)
         self._pool: cf.ProcessPoolExecutor | None = None
+        self._progress = None  # the workers' progress queue, made with the pool
 
     def _ensure_pool(self) -> cf.ProcessPoolExecutor:
         broken = self._pool is not None and getattr(self._pool, "_broken", False)
         if self._pool is None or broken:
             if broken:
                 self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = cf.ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_sigint)
+            context = multiprocessing.get_context("spawn")
+            if self._progress is None:
+                self._progress = context.Queue()
+            self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=context,
+                                                initializer=_init_worker, initargs=(self._progress,))
         return self._pool
+
+    def progress(self) -> dict[str, int]:
+        latest: dict[str, int] = {}
+        while self._progress is not None:
+            try:
+                name, episodes = self._progress.get_nowait()
+            except (queue_module.Empty, OSError, ValueError):
+                break
+            latest[name] = max(episodes, latest.get(name, 0))
+        return latest
 
     def submit(self, job: Job) -> cf.Future:
         return self._ensure_pool().submit(run_job, job, self.threads)
@@ -274,11 +325,15 @@ class LocalExecutor(Executor):
                 process.terminate()
         for process in processes:
             process.join(timeout=5)
+        self._progress = None  # a worker killed while putting may have left it half-written
 
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+        if self._progress is not None:
+            self._progress.close()
+            self._progress = None
 
 
 def _import_ray():
@@ -497,9 +552,9 @@ class _Display:
         self.console = Console(stderr=True)
         self.progress = Progress(
             TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-            TextColumn("running {task.fields[running]}  failed {task.fields[failed]}"),
+            TextColumn("running {task.fields[running]}  failed {task.fields[failed]}  {task.fields[jobs]}"),
             console=self.console, transient=False)
-        self.task = self.progress.add_task(title, total=total, running=0, failed=0)
+        self.task = self.progress.add_task(title, total=total, running=0, failed=0, jobs="")
 
     def __enter__(self):
         if self.enabled:
@@ -510,12 +565,19 @@ class _Display:
         if self.enabled:
             self.progress.__exit__(*exc)
 
-    def update(self, done: int, running: int, failed: int, line: str | None = None) -> None:
+    def update(self, done: int, running: int, failed: int, line: str | None = None, jobs: str = "") -> None:
         if not self.enabled:
             return
-        self.progress.update(self.task, completed=done, running=running, failed=failed)
+        self.progress.update(self.task, completed=done, running=running, failed=failed, jobs=jobs)
         if line:
             self.progress.console.print(line)
+
+
+def running_text(running: Sequence[Job], trained: Mapping[str, int]) -> str:
+    """``neither-seed0 4,250/9,000 episodes, both-seed0 4,120/9,000``: the jobs in flight that reported."""
+    parts = [f"{job.name} {trained[job.name]:,}/{int(job.config['training']['episodes']):,}"
+             for job in running if job.name in trained]
+    return (", ".join(parts) + " episodes") if parts else ""
 
 
 def run_sweep(store, experiment: str, jobs: Sequence[Job], executor: Executor, *, resume: bool = False,
@@ -538,6 +600,7 @@ def run_sweep(store, experiment: str, jobs: Sequence[Job], executor: Executor, *
     in_flight: dict[Any, tuple[Job, str]] = {}
     failed = 0
     done = len(skipped)
+    trained: dict[str, int] = {}  # episodes trained so far, by job name, as the workers report them
     last_beat = time.monotonic()
     title = f"{experiment} ({executor.name})"
 
@@ -568,7 +631,9 @@ def run_sweep(store, experiment: str, jobs: Sequence[Job], executor: Executor, *
                     token = ("submitting", run_id)  # so an interrupt here still ends the run
                     in_flight[token] = (job, run_id)
                     in_flight[executor.submit(job)] = in_flight.pop(token)
-                display.update(done, len(in_flight), failed)
+                trained.update(executor.progress())
+                display.update(done, len(in_flight), failed,
+                               jobs=running_text([job for job, _ in in_flight.values()], trained))
                 for handle, result in executor.wait(list(in_flight), POLL_S):
                     job, run_id = in_flight[handle]
                     result.name = job.name
