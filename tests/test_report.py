@@ -507,9 +507,10 @@ def test_the_default_evaluation_set_is_the_plain_held_out_one():
 
     sets = pd.DataFrame({
         "eval_set": ["heldout-n500-s20240601", "heldout-n500-s20240601+game.shooting_radius=25",
-                     "crossplay-n500-s20240601+evader=abc", "heldout-n500-s20240601+checkpoint=250"],
-        "episodes": [500, 500, 500, 500],
-        "written": pd.to_datetime(["2026-01-01", "2026-01-02", "2026-01-03", "2026-01-04"]),
+                     "crossplay-n500-s20240601+evader=abc", "heldout-n500-s20240601+evaluation.query=sampled",
+                     "heldout-n500-s20240601+checkpoint=250"],
+        "episodes": [500, 500, 500, 500, 500],
+        "written": pd.to_datetime(["2026-01-01", "2026-01-02", "2026-01-03", "2026-01-04", "2026-01-05"]),
     })
     assert choose_eval_set(sets) == "heldout-n500-s20240601"
     assert choose_eval_set(sets.iloc[1:]) == "heldout-n500-s20240601+checkpoint=250"  # none plain: most recent

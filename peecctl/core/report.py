@@ -417,8 +417,9 @@ def eval_set_summary(store, run_id: str) -> pd.DataFrame:
 
 
 #: Parts of an evaluation set id that mark a set of another kind than the plain held-out one:
-#: a pinned parameter (sensitivity), an earlier checkpoint, another evader (cross-play).
-_SPECIAL_SET_MARKS = ("+game.", "+rewards.", "+checkpoint=", "+evader=")
+#: a pinned parameter (sensitivity), an earlier checkpoint, another evader (cross-play),
+#: sampled instead of greedy queries (``evaluation.query = sampled``).
+_SPECIAL_SET_MARKS = ("+game.", "+rewards.", "+checkpoint=", "+evader=", "+evaluation.query=")
 
 
 def is_plain_eval_set(eval_set: str) -> bool:
