@@ -68,6 +68,20 @@ def test_detect_ablation_only_when_just_the_switches_and_seeds_differ():
     assert detect_ablation(*runs_of([configs[0], *periodic])) is None  # two methods
 
 
+def test_run_labels_name_ablation_configurations_else_methods():
+    from peecctl.core.report import run_labels
+
+    configs = list(ablation_configs("opponent-model", PEECConfig()).values())
+    runs = [{"id": f"r{i}", "name": f"n{i}", "method": "shadow", "seed": 0} for i in range(4)]
+    params = {r["id"]: flatten(c) for r, c in zip(runs, configs, strict=True)}
+    assert run_labels(runs, params) == ["neither", "pursuer only", "evader only", "both"]
+    seeded = [*runs, {"id": "r9", "name": "n9", "method": "shadow", "seed": 5}]
+    params["r9"] = flatten(from_dict({"training": {"seed": 5}}, configs[0]))
+    assert run_labels(seeded, params)[0] == "neither seed0" and run_labels(seeded, params)[-1] == "neither seed5"
+    periodic = [{"id": "p", "name": "p", "method": "periodic k=5", "seed": 0}, runs[0]]
+    assert run_labels(periodic, {"p": flatten(PEECConfig()), "r0": params["r0"]}) == ["periodic k=5", "shadow"]
+
+
 def planted(seed: int, wins: int, shots: int, n: int = 60) -> pd.DataFrame:
     rng = np.random.default_rng(seed)
     outcomes = ["capture"] * wins + ["shot"] * shots + ["timeout"] * (n - wins - shots)

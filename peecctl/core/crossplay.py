@@ -150,16 +150,16 @@ def crossplay_runs(store, run_ids: Sequence[str], checkpoint: str = "latest") ->
     checking that they play one game and that each has the checkpoint ``checkpoint`` names."""
     from peecctl.core.evaluation import choose_checkpoint
     from peecctl.core.methods import method_label
-    from peecctl.core.report import _flat_params, model_labels
+    from peecctl.core.report import _flat_params, run_labels
 
     if len(set(run_ids)) != len(run_ids):
         raise UsageError("a run is named twice; name each run once")
     records = [store.run(run_id) for run_id in run_ids]
     check_same_game(records)
     configs = [from_dict(r["config"]) for r in records]
-    rows = [{"id": r["id"], "name": r["name"], "method": method_label(c)}
+    rows = [{"id": r["id"], "name": r["name"], "method": method_label(c), "seed": r["seed"]}
             for r, c in zip(records, configs, strict=True)]
-    labels = model_labels(rows, _flat_params(store, list(run_ids)))
+    labels = run_labels(rows, _flat_params(store, list(run_ids)))
     out = []
     for record, config, label, row in zip(records, configs, labels, rows, strict=True):
         try:

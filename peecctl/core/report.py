@@ -659,6 +659,13 @@ def build_report(
     )
 
 
+def run_labels(runs: Sequence[Mapping[str, Any]], params: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """A label per run: its ablation configuration when the runs make up an ablation
+    (:func:`ablation_labels`, runs need ``seed`` too), else :func:`model_labels`."""
+    detected = detect_ablation(runs, params)
+    return ablation_labels(runs, detected) if detected is not None else model_labels(runs, params)
+
+
 def ablation_labels(runs: Sequence[Mapping[str, Any]], detected: DetectedAblation) -> list[str]:
     """A label per run of an ablation: its configuration ("pursuer only"), with ``seed S``
     appended when a configuration has several runs; still-colliding labels get the id's first 6 digits."""

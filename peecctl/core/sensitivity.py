@@ -137,20 +137,20 @@ class RunInfo:
 
 
 def run_infos(store, run_ids: Sequence[str], checkpoint: str | None = "latest") -> list[RunInfo]:
-    """The runs with their labels (``peecctl.core.report.model_labels`` on their method labels)
+    """The runs with their labels (``peecctl.core.report.run_labels``: ablation configurations, else methods)
     and the checkpoint step ``checkpoint`` names (``latest``, ``best`` or N, as ``peecctl eval``;
     None: no checkpoint is chosen)."""
     from peecctl.core.evaluation import choose_checkpoint
     from peecctl.core.methods import method_label
-    from peecctl.core.report import _flat_params, model_labels
+    from peecctl.core.report import _flat_params, run_labels
 
     if len(set(run_ids)) != len(run_ids):
         raise UsageError("a run is named twice; name each run once")
     records = [store.run(run_id) for run_id in run_ids]
     configs = [from_dict(r["config"]) for r in records]
-    labelled = [{"id": r["id"], "name": r["name"], "method": method_label(c)} for r, c in zip(records, configs,
-                                                                                              strict=True)]
-    labels = model_labels(labelled, _flat_params(store, run_ids))
+    labelled = [{"id": r["id"], "name": r["name"], "method": method_label(c), "seed": r["seed"]}
+                for r, c in zip(records, configs, strict=True)]
+    labels = run_labels(labelled, _flat_params(store, run_ids))
     out = []
     for record, config, label, row in zip(records, configs, labels, labelled, strict=True):
         step = None
