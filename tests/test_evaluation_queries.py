@@ -95,3 +95,13 @@ def test_an_unknown_query_mode_is_refused(tiny_config):
     config = tiny_config()
     with pytest.raises(UsageError, match="evaluation.query"):
         evaluate(config, shadow_state(config, 0.3), episodes=2, overrides=["evaluation.query=often"])
+
+
+def test_crossplay_builds_the_pursuer_as_its_runs_evaluation_query_says(tiny_config):
+    from peecctl.core.crossplay import pair_players
+
+    greedy, sampled = tiny_config(), tiny_config("evaluation.query=sampled")
+    state = shadow_state(greedy, 0.3)
+    assert pair_players(greedy, state, greedy, state)[0].query_sampling_seed is None
+    pursuer, evader = pair_players(sampled, state, greedy, state)
+    assert pursuer.query_sampling_seed == SAMPLED_QUERY_SEED and evader.query_sampling_seed is None

@@ -213,10 +213,11 @@ def crossplay_set_id(pursuer: CrossplayRun, evader: CrossplayRun, episodes: int,
 def pair_players(pursuer_config: PEECConfig, pursuer_state: dict, evader_config: PEECConfig, evader_state: dict,
                  device="cpu"):
     """(pursuer, evader): the pursuer built from its run's config and checkpoint, the SHADOW evader
-    from its own run's config and checkpoint, each exactly as ``peecctl eval`` builds it."""
+    from its own run's config and checkpoint, each exactly as ``peecctl eval`` builds it (the
+    pursuer's queries greedy or sampled as its run's ``evaluation.query`` says)."""
     from peecctl.core.evaluation import load_players
 
-    pursuer = load_players(pursuer_config, pursuer_state, device)["pursuer"]
+    pursuer = load_players(pursuer_config, pursuer_state, device, query=pursuer_config.evaluation.query)["pursuer"]
     evader = load_players(evader_config, evader_state, device)["evader"]
     return pursuer, evader
 
