@@ -157,7 +157,6 @@ def uncertainty(
     prediction error on sigma and on t - t0 (FDR across the two).
     """
     from peecctl.commands.train import resolve_device, set_threads
-    from peecctl.core.evaluation import evaluation_config
     from peecctl.core.sensitivity import (
         CONTROLS,
         QUERY_ANCHORS,
@@ -195,7 +194,6 @@ def uncertainty(
         if not info.config.agents.pursuer.opponent_model.enabled:
             raise UsageError(f"run {run_id} ({info.label}) has no pursuer opponent model "
                              "(agents.pursuer.opponent_model.enabled = false): it predicts no sigma")
-        evaluation_config(info.config, set_ or ())  # a bad --set fails before anything is evaluated
         eval_set, records, evaluated = held_out_records(
             store, info, set_ or (), episodes=episodes, eval_seed=eval_seed, checkpoint=checkpoint, force=force,
             device=device, prepare=set_threads, announce=None if as_json else _announce)

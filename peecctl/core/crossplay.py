@@ -217,8 +217,8 @@ def pair_players(pursuer_config: PEECConfig, pursuer_state: dict, evader_config:
     pursuer's queries greedy or sampled as its run's ``evaluation.query`` says)."""
     from peecctl.core.evaluation import load_players
 
-    pursuer = load_players(pursuer_config, pursuer_state, device, query=pursuer_config.evaluation.query)["pursuer"]
-    evader = load_players(evader_config, evader_state, device)["evader"]
+    pursuer = load_players(pursuer_config, pursuer_state, device)["pursuer"]
+    evader = load_players(evader_config, evader_state, device, query="greedy")["evader"]
     return pursuer, evader
 
 

@@ -89,15 +89,16 @@ def evaluation_seeds(eval_seed: int, episodes: int) -> np.ndarray:
     return episode_seeds(eval_seed, episodes, EVALUATION)
 
 
-def load_players(run_config: PEECConfig, policy_state: dict, device="cpu", query: str = "greedy",
+def load_players(run_config: PEECConfig, policy_state: dict, device="cpu", query: str | None = None,
                  ) -> dict[str, LearningPlayer]:
     """The run's pursuer (of its method) and evader, with the weights of a policy checkpoint.
     A random-communication pursuer draws its queries from the same fixed seed every time;
-    ``query = "sampled"`` makes a Bernoulli query policy sample its queries likewise."""
+    ``query`` (default: the config's ``evaluation.query``) ``"sampled"`` makes a Bernoulli query
+    policy sample its queries likewise."""
     players = build_players(run_config, device, seed=0, lanes=1, learning=False)
     for role, player in players.items():
         player.load_policy_state_dict(policy_state["players"][role])
-        if query == "sampled":
+        if (query or run_config.evaluation.query) == "sampled":
             player.query_sampling_seed = SAMPLED_QUERY_SEED
     return players
 
@@ -123,7 +124,7 @@ def replay_positions(run_config: PEECConfig, policy_state: dict, episodes: pd.Da
     """Play stored episodes again (their seeds, with r_sh and rho pinned to the recorded
     values) with the policies that produced them, keeping every position: the policies are
     deterministic, so each replay is its stored episode step by step."""
-    players = load_players(run_config, policy_state, device, query=run_config.evaluation.query)
+    players = load_players(run_config, policy_state, device)
     pins = {"speed_ratio": episodes["speed_ratio"].to_numpy(), "shooting_radius": episodes["shooting_radius"].to_numpy()}
     return play_episodes(run_config, episodes["seed"].to_numpy(), players["pursuer"], players["evader"],
                          deterministic=True, pins=pins, positions=True)
