@@ -120,8 +120,8 @@ def _differences(a: Mapping, b: Mapping, prefix: str) -> list[str]:
     return out
 
 
-def check_same_game(records: Sequence[Mapping]) -> None:
-    """Refuse runs whose ``game`` or ``rewards`` sections differ (named in one line)."""
+def check_same_game(records: Sequence[Mapping], command: str = "cross-play") -> None:
+    """Refuse runs whose ``game`` or ``rewards`` sections differ (named in one line, for ``command``)."""
     first = records[0]
     for other in records[1:]:
         diffs = []
@@ -129,8 +129,8 @@ def check_same_game(records: Sequence[Mapping]) -> None:
             diffs += _differences(first["config"].get(section, {}), other["config"].get(section, {}), f"{section}.")
         if diffs:
             shown = "; ".join(diffs[:3]) + (f"; and {len(diffs) - 3} more" if len(diffs) > 3 else "")
-            raise UsageError(f"runs {first['id']} and {other['id']} play different games ({shown}): cross-play "
-                             "needs the same game and rewards for every run; select runs with --runs")
+            raise UsageError(f"runs {first['id']} and {other['id']} play different games ({shown}): {command} "
+                             "needs the same game and rewards for every run; select other runs")
 
 
 @dataclass
@@ -145,7 +145,8 @@ class CrossplayRun:
     checkpoint: int
 
 
-def crossplay_runs(store, run_ids: Sequence[str], checkpoint: str = "latest") -> list[CrossplayRun]:
+def crossplay_runs(store, run_ids: Sequence[str], checkpoint: str = "latest",
+                   command: str = "cross-play") -> list[CrossplayRun]:
     """The runs with their labels (as ``peecctl report`` labels them) and checkpoint steps, after
     checking that they play one game and that each has the checkpoint ``checkpoint`` names."""
     from peecctl.core.evaluation import choose_checkpoint
@@ -155,7 +156,7 @@ def crossplay_runs(store, run_ids: Sequence[str], checkpoint: str = "latest") ->
     if len(set(run_ids)) != len(run_ids):
         raise UsageError("a run is named twice; name each run once")
     records = [store.run(run_id) for run_id in run_ids]
-    check_same_game(records)
+    check_same_game(records, command)
     configs = [from_dict(r["config"]) for r in records]
     rows = [{"id": r["id"], "name": r["name"], "method": method_label(c), "seed": r["seed"]}
             for r, c in zip(records, configs, strict=True)]

@@ -46,7 +46,10 @@ class Player(Protocol):
         """The opponent model's estimate from ``Mediator.opponent_model_inputs``, or None."""
 
     def act(self, obs: np.ndarray, deterministic: bool):
-        """Evader: steering (B,). Pursuer: (steering (B,), query (B,))."""
+        """Evader: steering (B,). Pursuer: (steering (B,), query (B,)).
+
+        A player may also set ``sees_opponent = True``: its estimate is then the opponent's true
+        position (the oracle reference pursuer; see :func:`_estimate`)."""
 
 
 class ScriptedPlayer:
@@ -92,12 +95,20 @@ def step_players(game: PEECGame, mediator: Mediator, pursuer: Player, evader: Pl
     steer_p, query = pursuer.act(obs_pursuer, deterministic)
     steer_e = evader.act(obs_evader, deterministic)
     info = game.step(steer_p, steer_e, query)
-    estimate_p = pursuer.estimate(mediator.opponent_model_inputs("pursuer"))
-    estimate_e = evader.estimate(mediator.opponent_model_inputs("evader"))
+    estimate_p = _estimate(pursuer, "pursuer", mediator, game.evader_xy)
+    estimate_e = _estimate(evader, "evader", mediator, game.pursuer_xy)
     mediator.update(info)
     next_p, next_e = mediator.observations(estimate_p, estimate_e)
     return Step(info, np.asarray(steer_p), np.asarray(steer_e), np.asarray(query), estimate_p, estimate_e,
                 next_p, next_e)
+
+
+def _estimate(player: Player, role: str, mediator: Mediator, opponent_xy: np.ndarray) -> OpponentEstimate | None:
+    """The player's estimate of the opponent at t+1: its opponent model's, or, for a player that
+    ``sees_opponent`` (the oracle reference pursuer, not a legal player), the true position."""
+    if getattr(player, "sees_opponent", False):
+        return OpponentEstimate(opponent_xy, np.zeros(len(opponent_xy)))
+    return player.estimate(mediator.opponent_model_inputs(role))
 
 
 def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *, deterministic: bool = True,

@@ -1,13 +1,17 @@
-"""Scripted players, for simulation, tests and the default opponents of the Gymnasium views.
+"""Scripted policies: the reference players of SPEC section 4b, ``peecctl simulate`` and the
+default opponents of the Gymnasium views.
 
-Both work on batches of internal states (B, OBSERVATION_DIM) from the Mediator and accept a
-single observation (OBSERVATION_DIM,) too.
+Each works on batches of internal states (B, obs_dim) from the Mediator and accepts a single
+observation (obs_dim,) too; they read only SPEC section 3's fields (the first
+OBSERVATION_DIM columns), so an internal state with derived features appended works as well.
+:mod:`peecctl.core.agents.reference` turns them into the named reference players.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from peecctl.core.agents.rules import observation_uniforms
 from peecctl.core.config import GameConfig
 from peecctl.core.game import wrap_angle
 from peecctl.core.mediator import FIELD
@@ -59,7 +63,9 @@ class ScriptedPursuer:
 
 
 class ScriptedEvader:
-    """Turns away from the pursuer's last known position, and away from walls it comes close to."""
+    """The flee evader: turns away from the pursuer's last known position (the estimate, which
+    is the last observed position without an opponent model), and away from every wall closer
+    than ``WALL_MARGIN`` W, harder the closer it is."""
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         single = obs.ndim == 1
@@ -74,3 +80,18 @@ class ScriptedEvader:
         direction = away + 3.0 * (push_low - push_high)
         steer = steer_towards(obs, direction)
         return steer.astype(np.float32)[:1] if single else steer
+
+
+class RandomSteeringEvader:
+    """Steers a ~ U(-1, 1) on every step. The uniform is a hash of ``seed`` and the evader's
+    internal state (:func:`observation_uniforms`), so an episode draws the same steering in any
+    batch, in any order, and on a replay."""
+
+    def __init__(self, seed: int):
+        self.seed = seed
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        single = obs.ndim == 1
+        obs = np.atleast_2d(obs)
+        steer = (2.0 * observation_uniforms(obs, self.seed) - 1.0).astype(np.float32)
+        return steer[:1] if single else steer
