@@ -137,7 +137,7 @@ def test_ablation_report_pools_seeds_and_tests_every_pair(tmp_path):
 
 
 def test_ablate_opponent_model_cli_writes_four_finished_runs_and_the_report(cli, tmp_path):
-    db = tmp_path / "runs.db"
+    db = tmp_path / "new" / "runs.db"  # ablate creates the store, its folder too
     args = ["--db", db, "ablate", "opponent-model", *TINY, "--episodes", 4, "--eval-episodes", 4, "--workers", 1]
     result = cli(*args, "--json")
     assert result.exit_code == 0, result.output

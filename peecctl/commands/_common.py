@@ -47,12 +47,19 @@ ArtifactsOption = Annotated[
 ]
 
 
-def open_store(ctx: typer.Context, db: str | None = None, artifacts: Path | None = None, *, check: bool = True):
-    """The Store a command works on: its own --db/--artifacts, else the root's, else the defaults."""
+def open_store(ctx: typer.Context, db: str | None = None, artifacts: Path | None = None, *,
+               create: bool = False, check: bool = True):
+    """The Store a command works on: its own --db/--artifacts, else the root's, else the defaults.
+
+    Only commands that start runs (``train``, ``ablate``) or build the schema (``db upgrade``)
+    pass ``create=True``. Every other command opens an existing store: a missing SQLite file
+    is ``Error: no database at PATH: ...`` (exit 2) and nothing is created, so a mistyped
+    --db or $PEECCTL_DB cannot leave an empty second store behind.
+    """
     from peecctl.core.store import Store  # keeps SQLAlchemy out of commands that need no store
 
     state = ctx.obj if isinstance(ctx.obj, AppState) else AppState()
-    return Store(db or state.db, artifacts=artifacts or state.artifacts, check=check)
+    return Store(db or state.db, artifacts=artifacts or state.artifacts, create=create, check=check)
 
 
 def resolve_config(config_file: Path | None, overrides: list[str] | None) -> PEECConfig:
@@ -83,15 +90,24 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def render(rows: list[dict], *, as_json: bool, title: str | None = None, columns: list[str] | None = None) -> None:
-    """Rows of dicts as a Rich table on stdout, or as a JSON list with ``as_json``."""
+def render(rows: list[dict], *, as_json: bool, title: str | None = None, columns: list[str] | None = None,
+           whole: tuple[str, ...] = ()) -> None:
+    """Rows of dicts as a Rich table on stdout, or as a JSON list with ``as_json``.
+
+    Columns named in ``whole`` are never wrapped or cut (e.g. run ids, which users copy);
+    the others give way in a narrow terminal.
+    """
     if as_json:
         print_json(rows)
         return
     columns = columns or (list(rows[0]) if rows else [])
+    cells = [[_cell(row.get(c)) for c in columns] for row in rows]
     table = Table(title=title)
-    for column in columns:
-        table.add_column(column)
-    for row in rows:
-        table.add_row(*(_cell(row.get(c)) for c in columns))
+    for i, column in enumerate(columns):
+        if column in whole:
+            table.add_column(column, no_wrap=True, min_width=max([len(column), *(len(r[i]) for r in cells)]))
+        else:
+            table.add_column(column)
+    for row in cells:
+        table.add_row(*row)
     Console(width=None if sys.stdout.isatty() else WIDE_OUTPUT).print(table)

@@ -110,7 +110,7 @@ def _ablate(ctx: typer.Context, kind: str, *, method, episodes, eval_episodes, e
     jobs = ablation_jobs(kind, method=method, episodes=episodes, eval_episodes=eval_episodes, eval_seed=eval_seed,
                          seeds=parse_seeds(seeds), config=config, set_=set_, profile=profile, device=device)
     experiment = experiment or f"ablate-{kind}-{method}"
-    store = open_store(ctx, db)
+    store = open_store(ctx, db, create=True)
     plan_sweep(store, experiment, jobs, resume)  # refuse a clash before any worker starts
     with make_executor(executor, workers=workers, address=address) as pool:
         try:

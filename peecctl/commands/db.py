@@ -27,7 +27,7 @@ def upgrade(ctx: typer.Context, db: DbOption = None, as_json: JsonFlag = False) 
 
     Runs in one transaction: a failed upgrade leaves the database as it was.
     """
-    store = open_store(ctx, db, check=False)
+    store = open_store(ctx, db, create=True, check=False)
     state = store.schema()
     if state.state in ("ahead", "foreign"):
         check_schema(state, store.db_hint)

@@ -31,8 +31,9 @@ app = typer.Typer(help="List, inspect, export and remove runs of the experiment 
 
 RunRef = Annotated[str, typer.Argument(metavar="RUN", help="A run id, a unique prefix of it, or the run's name.")]
 OutFile = Annotated[Path | None, typer.Option("--out", "-o", help="Write to this file instead of stdout.")]
-# Few enough that a run id is never cut in an 80-column terminal; --json has every field.
-LIST_COLUMNS = ["id", "name", "experiment", "method", "status"]
+# What `runs list` shows (and --sort takes); --json has every field of the run besides.
+LIST_COLUMNS = ["id", "name", "experiment", "method", "status", "started_at", "duration_s", "episodes",
+                "validation_P_win"]
 
 
 class TableFormat(str, enum.Enum):
@@ -74,18 +75,41 @@ def list_runs(
         str | None, typer.Option("--status", "-s", help="Only runs with this status: RUNNING, FINISHED, FAILED, KILLED.")
     ] = None,
     deleted: Annotated[bool, typer.Option("--deleted", help="Include soft-deleted runs.")] = False,
+    sort: Annotated[
+        str | None, typer.Option("--sort", metavar="COLUMN", help="Order by this column: " + ", ".join(LIST_COLUMNS) + ".")
+    ] = None,
+    desc: Annotated[bool, typer.Option("--desc", help="With --sort: largest (latest) first.")] = False,
     db: DbOption = None,
     as_json: JsonFlag = False,
 ) -> None:
-    """List runs, oldest first (--json: every recorded field of each)."""
+    """List runs, oldest first: when each started, its wall time, episodes trained of its budget
+    and last validation P_win (--json: these and every recorded field of each run)."""
+    columns = LIST_COLUMNS + (["deleted"] if deleted else [])
+    if sort is not None and sort not in columns:
+        raise UsageError(f"--sort {sort!r} is not a column of the list; choose one of {', '.join(columns)}")
+    if desc and sort is None:
+        raise UsageError("--desc reverses --sort: give --sort COLUMN too")
     store = open_store(ctx, db)
-    frame = store.runs(experiment=experiment, method=method, status=status, include_deleted=deleted)
+    frame = store.runs(experiment=experiment, method=method, status=status, include_deleted=deleted,
+                       with_progress=True)
+    if sort is not None:  # stable, missing values last either way
+        frame = frame.sort_values(sort, ascending=not desc, kind="stable", na_position="last")
     records = frame_records(frame)
     if as_json:
         print_json(records)
         return
-    render([_short_times(r) for r in records], as_json=False, title=f"runs in {display_url(store.url)}",
-           columns=LIST_COLUMNS + (["deleted"] if deleted else []))
+    render([_list_row(r) for r in records], as_json=False, title=f"runs in {display_url(store.url)}",
+           columns=columns, whole=("id",))
+
+
+def _list_row(record: dict) -> dict:
+    """A run as `runs list` shows it: times to the second, episodes as done/budget."""
+    row = _short_times(record)
+    if row["duration_s"] is not None:
+        row["duration_s"] = round(row["duration_s"])
+    if row["episodes"] is not None and row["episodes_budget"] is not None:
+        row["episodes"] = f"{row['episodes']:,}/{row['episodes_budget']:,}"
+    return row
 
 
 @app.command("show")
@@ -179,12 +203,13 @@ def rm(
 def reap(
     ctx: typer.Context,
     grace: Annotated[
-        float, typer.Option("--grace", min=0, help="Seconds without a heartbeat after which a run counts as dead.")
+        float, typer.Option("--grace", min=0, help="Seconds without a heartbeat after which a run of another host counts as dead.")
     ] = REAP_GRACE_S,
     db: DbOption = None,
     as_json: JsonFlag = False,
 ) -> None:
-    """Mark FAILED the RUNNING runs whose heartbeat is older than --grace and whose process is gone."""
+    """Mark FAILED the RUNNING runs whose process is gone: on this host at once (by pid), of other
+    hosts once their heartbeat is older than --grace."""
     store = open_store(ctx, db)
     reaped = [{k: plain_value(v) for k, v in row.items()} for row in store.reap(grace)]
     if not reaped and not as_json:

@@ -82,7 +82,7 @@ def train(
     name: Annotated[str | None, typer.Option("--name", help="Name of the run (default: METHOD-seedS-ID).")] = None,
     experiment: Annotated[str, typer.Option("--experiment", help="Experiment the run belongs to.")] = "default",
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "cpu",
-    resume: Annotated[str | None, typer.Option("--resume", metavar="RUN", help="Continue a KILLED or FAILED run from its last checkpoint.")] = None,
+    resume: Annotated[str | None, typer.Option("--resume", metavar="RUN", help="Continue a KILLED or FAILED run from its last checkpoint (or a RUNNING one whose process is gone).")] = None,
     db: Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")] = None,
     as_json: JsonFlag = False,
 ) -> None:
@@ -100,7 +100,7 @@ def train(
     if k is not None and k < 1:
         raise UsageError("--k must be at least 1")
     device = resolve_device(device)
-    store = open_store(ctx, db)
+    store = open_store(ctx, db, create=resume is None)  # a resume needs the store its run is in
 
     if resume is not None:
         if any(v is not None for v in (episodes, seed, k, config, set_, profile, name)) or method == ALL:
@@ -141,6 +141,9 @@ def _train_one(store, cfg: PEECConfig | None, *, name: str | None = None, experi
     err = Console(stderr=True)
     if resume is not None:
         run_id = store.resolve_run(resume)
+        released = store.release_run(run_id)  # refuses a RUNNING run whose process may be alive
+        if released:
+            typer.echo(f"peecctl: {released}; resuming it", err=True)
         info = store.run(run_id)
         if info["status"] not in STOPPABLE:
             raise UsageError(f"run {run_id} is {info['status']}: only a KILLED or FAILED run can be resumed")

@@ -39,6 +39,14 @@ class StoreUnavailable(StoreError, UsageError):
     """The database path or URL cannot be opened or created (exit code 2)."""
 
 
+class DatabaseMissing(StoreUnavailable):
+    """A command that only reads (or adds to existing runs) was pointed at no database (exit code 2)."""
+
+
+class RunStillRunning(UsageError):
+    """A RUNNING run whose process may still be alive cannot be resumed (exit code 2)."""
+
+
 class SchemaVersionError(StoreError, UsageError):
     """runs.db was written by an older or newer peecctl; the message names the fix (exit code 2)."""
 

@@ -34,6 +34,7 @@ import multiprocessing
 import os
 import queue as queue_module
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -496,7 +497,8 @@ def plan_sweep(store, experiment: str, jobs: Sequence[Job], resume: bool) -> tup
 
     Refuses (before anything is written) a sweep whose job names are already runs of the
     experiment without ``resume``; with ``resume``, a FINISHED run trained with another config
-    than its job's, and a RUNNING one (another driver may be running it).
+    than its job's, and a RUNNING one whose driver may still be running it. A RUNNING run whose
+    driver is gone (``Store.release_run``) is marked FAILED, said on stderr, and rerun.
     """
     names = [j.name for j in jobs]
     if len(set(names)) != len(names):
@@ -523,10 +525,10 @@ def plan_sweep(store, experiment: str, jobs: Sequence[Job], resume: bool) -> tup
                     "than this sweep's job: resume with the options it was started with, or use another --experiment")
             skipped.append(_summary(job, run["id"], "FINISHED", skipped=True))
             continue
-        if running:
-            raise UsageError(
-                f"run {running[-1]['id']} ({job.name}) is RUNNING: another sweep may still run it; stop that one, "
-                "or mark it with `peecctl runs reap` if its driver is gone, then --resume")
+        for run in running:  # its driver may be gone: then it is FAILED now and rerun like one
+            released = store.release_run(run["id"])  # refuses one whose driver may still run it
+            if released:
+                print(f"peecctl: {released}; rerunning its job", file=sys.stderr)
         if rows:
             replaces[job.name] = rows[-1]["id"]
         todo.append(job)

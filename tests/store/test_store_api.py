@@ -15,6 +15,7 @@ import pytest
 from peecctl.core.config import PEECConfig, config_hash, flatten, load_config, to_dict
 from peecctl.core.errors import (
     AmbiguousRun,
+    DatabaseMissing,
     RunNotFound,
     SchemaVersionError,
     StoreUnavailable,
@@ -299,6 +300,12 @@ def test_a_missing_parent_folder_is_created(tmp_path):
 def test_an_in_memory_database_is_refused_and_create_false_does_not_create(tmp_path):
     with pytest.raises(StoreUnavailable, match="in-memory"):
         Store("sqlite://")
+    absent = tmp_path / "new" / "absent.db"
+    for check in (True, False):
+        with pytest.raises(DatabaseMissing) as err:
+            Store(absent, create=False, check=check)
+        assert str(err.value) == f"no database at {absent}: train a run first, or check --db / $PEECCTL_DB"
+    assert not (tmp_path / "new").exists()  # neither the file nor its folder
+    (tmp_path / "empty.db").touch()  # a file without tables is not created into either
     with pytest.raises(SchemaVersionError, match="no peecctl tables yet: run `peecctl db upgrade --db "):
-        Store(tmp_path / "absent.db", create=False)
-    assert not (tmp_path / "absent.db").exists()
+        Store(tmp_path / "empty.db", create=False)

@@ -51,12 +51,13 @@ def filled(store):
 
 def test_runs_list_json_is_every_field_of_every_run(cli, store, filled, db_path):
     listed = cli.json("runs", "list", "--db", db_path)
-    expected = frame_records(store.runs())
+    expected = frame_records(store.runs(with_progress=True))
     # A RUNNING run's duration grows between the two reads; everything else is equal.
     assert listed[2].pop("duration_s") <= expected[2].pop("duration_s")
     assert listed == expected
     assert [r["id"] for r in listed] == ["5ad0aaaa0001", "5ad0bbbb0002", "c0ffee000003"]
-    assert list(listed[0]) == RUN_COLUMNS and listed[0]["duration_s"] > 0
+    assert list(listed[0]) == [*RUN_COLUMNS, "episodes", "episodes_budget", "validation_P_win"]
+    assert listed[0]["duration_s"] > 0
     first = listed[0]
     assert (first["name"], first["experiment"], first["method"], first["status"], first["seed"]) == (
         "shadow-main", "table2", "shadow", "FINISHED", 0)
@@ -102,8 +103,10 @@ def test_the_database_comes_from_the_command_the_root_or_the_environment(cli, tm
     assert methods("--db", tmp_path / "a.db", "runs", "list", "--json") == ["method-a"]
     monkeypatch.delenv("PEECCTL_DB")
     monkeypatch.chdir(tmp_path)
-    assert methods("runs", "list", "--json") == []  # ./runs.db, created empty
-    assert (tmp_path / "runs.db").exists()
+    missing = cli("runs", "list", "--json")  # ./runs.db: not there, and not created
+    assert missing.exit_code == 2 and missing.stderr == (
+        f"Error: no database at {tmp_path / 'runs.db'}: train a run first, or check --db / $PEECCTL_DB\n")
+    assert not (tmp_path / "runs.db").exists()
 
 
 def test_runs_show_json(cli, store, filled, db_path):
@@ -149,7 +152,7 @@ def test_an_unknown_or_ambiguous_run_is_a_one_line_error_with_exit_code_2(cli, f
 
 
 def test_an_unwritable_database_path_is_a_one_line_error(cli):
-    result = cli("runs", "list", "--db", "/proc/peecctl-test/runs.db")
+    result = cli("db", "upgrade", "--db", "/proc/peecctl-test/runs.db")
     assert result.exit_code == 2
     assert result.stderr.startswith("Error: cannot create the folder /proc/peecctl-test for the database")
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.output

@@ -149,22 +149,20 @@ CHILD_CRASH = """
 """
 
 
-def test_reap_fails_a_run_whose_heartbeat_is_stale_and_whose_process_is_gone(store, db_path, run_python):
+def test_reap_fails_a_local_run_whose_process_is_gone_at_once(store, db_path, run_python):
     child = run_python(CHILD_CRASH, db_path)
     run_id = child.stdout.readline().strip()
     child.wait(timeout=30)
     assert child.returncode == 9
     assert _status(store, run_id) == ("RUNNING", None)  # a crash leaves it RUNNING ...
 
-    assert store.reap(60) == []  # ... still inside the grace period
-    later = utcnow() + timedelta(seconds=120)
-    reaped = store.reap(60, now=later)
+    reaped = store.reap(3600)  # ... until reap, which needs no grace for a pid of this host
     assert [r["id"] for r in reaped] == [run_id]
     status, error = _status(store, run_id)
+    beat = store.run(run_id)["heartbeat_at"].isoformat(timespec="seconds")
     assert status == "FAILED"
-    assert error.startswith("reaped: no heartbeat since ") and f"pid {child.pid}) is gone" in error
-    assert store.run(run_id)["ended_at"] == later
-    assert store.reap(60, now=later) == []  # reaping twice changes nothing
+    assert error == f"reaped: its process {child.pid} on {socket.gethostname()} is gone (last heartbeat {beat} UTC)"
+    assert store.reap(0) == []  # reaping twice changes nothing
 
 
 def test_reap_leaves_a_live_process_alone_and_judges_other_hosts_by_heartbeat(store):

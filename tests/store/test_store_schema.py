@@ -184,10 +184,14 @@ def test_cli_db_upgrade_refuses_a_newer_database(cli, db_path):
 
 def test_db_status_of_a_missing_database_creates_nothing(cli, tmp_path):
     path = tmp_path / "absent.db"
-    assert cli.json("db", "status", "--db", path) == [
-        {"database": str(path), "revision": None, "head": "0002", "state": "missing"}
-    ]
+    result = cli("db", "status", "--db", path, "--json")
+    assert result.exit_code == 2 and result.stdout == ""
+    assert result.stderr == f"Error: no database at {path}: train a run first, or check --db / $PEECCTL_DB\n"
     assert not path.exists()
+    assert cli.json("db", "upgrade", "--db", path)[0]["to"] == "0002"  # what creates one
+    assert cli.json("db", "status", "--db", path) == [
+        {"database": str(path), "revision": "0002", "head": "0002", "state": "current"}
+    ]
 
 
 def test_db_backup_is_one_consistent_file_even_while_a_run_writes(cli, store, db_path, tmp_path):

@@ -20,7 +20,8 @@ How it ends:
 - KeyboardInterrupt (also without the handlers): KILLED;
 - any other exception: FAILED, with the exception and its traceback as the error;
 - the process dies without running Python (SIGKILL, power loss): the run stays RUNNING until
-  ``peecctl runs reap`` sees its heartbeat older than the grace period and marks it FAILED.
+  ``peecctl runs reap`` or ``peecctl train --resume`` finds its process gone (at once on its
+  own host, see :mod:`processes`; after the heartbeat grace from another) and marks it FAILED.
 
 A daemon thread stamps the heartbeat every ``heartbeat_interval`` seconds while the run is open.
 """
@@ -42,7 +43,7 @@ if TYPE_CHECKING:
     from peecctl.core.store.store import Store
 
 HEARTBEAT_INTERVAL_S = 30.0  # how often a running run stamps its heartbeat
-REAP_GRACE_S = 300.0  # `runs reap` default: ten missed heartbeats mean the process is gone
+REAP_GRACE_S = 300.0  # `runs reap` default for other hosts' runs: ten missed heartbeats mean it is gone
 _ERROR_CHARS = 8000  # the tail of a traceback kept in runs.error
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 

@@ -21,7 +21,6 @@ import math
 import os
 import shlex
 import shutil
-import socket
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -37,9 +36,16 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from peecctl.core.config import PEECConfig, config_hash, flatten, to_dict
-from peecctl.core.errors import AmbiguousRun, RunNotFound, UsageError
+from peecctl.core.errors import (
+    AmbiguousRun,
+    DatabaseMissing,
+    RunNotFound,
+    RunStillRunning,
+    UsageError,
+)
 from peecctl.core.store.engine import (
     ARTIFACTS_ENV,
+    DB_ENV,
     display_url,
     make_engine,
     resolve_url,
@@ -57,6 +63,7 @@ from peecctl.core.store.models import (
     Run,
     RunStatus,
 )
+from peecctl.core.store.processes import ProcessState, run_process_state
 from peecctl.core.store.provenance import environment_info
 from peecctl.core.store.schema import SchemaState, check_schema, schema_state, upgrade
 
@@ -84,6 +91,9 @@ EPISODE_COLUMNS = [
 # Columns a caller may give to add_episodes (run_id and eval_set come from the arguments).
 EPISODE_INPUT_COLUMNS = EPISODE_COLUMNS[2:]
 ARTIFACT_COLUMNS = ["run_id", "kind", "path", "sha256", "size", "step", "created_at", "file"]
+PROGRESS_COLUMNS = ["run_id", "episodes", "episodes_budget", "validation_P_win"]
+BUDGET_KEY = "training.episodes"  # the param holding a run's training budget
+VALIDATION_P_WIN = "validation/P_win"  # the metric key of the validation curve's P_win
 
 
 def utcnow() -> datetime:
@@ -203,7 +213,10 @@ class Store:
         ``artifacts/`` beside a SQLite file (``./artifacts`` for a server database).
         Artifact paths in the database are relative to it, so the two move together.
     create:
-        Create a database that does not exist yet (at the newest schema).
+        Create a database that does not exist yet (at the newest schema). With
+        ``create=False`` a missing SQLite file is refused (:class:`DatabaseMissing`) and
+        nothing is created, not even its folder: what commands that only read (or add to
+        existing runs) open.
     check:
         Refuse a database at another schema version (:class:`SchemaVersionError` says which
         command fixes it). ``peecctl db`` opens with ``check=False``.
@@ -218,6 +231,9 @@ class Store:
         check: bool = True,
     ) -> None:
         self.url = resolve_url(db)
+        path = sqlite_path(self.url)
+        if not create and path is not None and not path.exists():
+            raise DatabaseMissing(f"no database at {path}: train a run first, or check --db / ${DB_ENV}")
         self.engine = make_engine(self.url)
         self._writer = write_engine(self.engine)
         self.artifacts_dir = self._artifacts_dir(artifacts)
@@ -558,11 +574,14 @@ class Store:
         params: Mapping[str, Any] | None = None,
         include_deleted: bool = False,
         with_params: bool = False,
+        with_progress: bool = False,
     ) -> pd.DataFrame:
         """One row per run (columns ``RUN_COLUMNS``), oldest first, filtered as asked.
 
         ``params`` keeps runs whose flattened config has each ``key == value`` (numbers compare
-        as numbers, so 30 matches 30.0). ``with_params`` adds one column per config key.
+        as numbers, so 30 matches 30.0). ``with_params`` adds one column per config key;
+        ``with_progress`` the columns of :meth:`training_progress` (episodes, episodes_budget,
+        validation_P_win).
         """
         stmt = self._run_select().order_by(Run.created_at, Run.id)
         if experiment is not None:
@@ -588,6 +607,9 @@ class Store:
         if not include_deleted:
             stmt = stmt.where(Run.deleted.is_(False), Experiment.deleted.is_(False))
         frame = self._run_rows(stmt)
+        if with_progress:
+            progress = self.training_progress(frame["id"].tolist()).drop(columns="run_id")
+            frame = pd.concat([frame, progress], axis=1)
         if with_params and len(frame):
             wide = self.params(frame["id"].tolist()).pivot(index="run_id", columns="key", values="value")
             frame = frame.merge(wide, how="left", left_on="id", right_index=True)
@@ -601,6 +623,30 @@ class Store:
         record = {k: (None if _missing(v) else v) for k, v in frame.iloc[0].to_dict().items()}
         record["config"] = self._read(sa.select(Run.config).where(Run.id == run_id))[0]["config"] or {}
         return record
+
+    def training_progress(self, run_ids: Sequence[str]) -> pd.DataFrame:
+        """How far each run's training got, as far as the store knows (columns ``PROGRESS_COLUMNS``).
+
+        ``episodes``: training episodes done at the run's last curve point (its last
+        validation; 0 for a run with a budget and no curve yet); ``episodes_budget``: its
+        ``training.episodes``; ``validation_P_win``: P_win of its last validation. Missing
+        where a run has no such data (e.g. no config). One row per id, in the order given.
+        """
+        ids = list(run_ids)
+        done = {r["run_id"]: r["episodes"] for r in self._read(
+            sa.select(Metric.run_id, sa.func.max(Metric.episode).label("episodes"))
+            .where(Metric.run_id.in_(ids)).group_by(Metric.run_id))}
+        budget = {r["run_id"]: r["value_num"] for r in self._read(
+            sa.select(Param.run_id, Param.value_num).where(Param.run_id.in_(ids), Param.key == BUDGET_KEY))}
+        p_win = {r["run_id"]: r["value"] for r in self._read(  # ordered, so the last row of a run wins
+            sa.select(Metric.run_id, Metric.value)
+            .where(Metric.run_id.in_(ids), Metric.key == VALIDATION_P_WIN)
+            .order_by(Metric.run_id, Metric.step, Metric.id))}
+        rows = [{"run_id": i,
+                 "episodes": done[i] if done.get(i) is not None else (0 if budget.get(i) is not None else None),
+                 "episodes_budget": budget.get(i), "validation_P_win": p_win.get(i)} for i in ids]
+        return _typed(pd.DataFrame(rows, columns=PROGRESS_COLUMNS), ints=["episodes", "episodes_budget"],
+                      floats=["validation_P_win"])
 
     def params(self, run_ids: str | Sequence[str] | None = None) -> pd.DataFrame:
         """The flattened configs, long: one row per (run_id, key) with the decoded ``value``."""
@@ -639,45 +685,99 @@ class Store:
         self._write(lambda s: s.execute(sa.delete(Artifact).where(Artifact.run_id == run_id)))
         return removed
 
-    def reap(self, grace_s: float, *, now: datetime | None = None) -> list[dict]:
-        """Mark FAILED every RUNNING run whose heartbeat is older than ``grace_s`` seconds and
-        whose process is gone; returns those runs (id, name, host, pid, heartbeat_at).
+    def _running_rows(self, *where) -> list:
+        return self._read(
+            sa.select(Run.id, Run.name, Run.host, Run.pid, Run.heartbeat_at, Run.started_at, Run.created_at)
+            .where(Run.status == RunStatus.RUNNING.value, *where)
+            .order_by(Run.created_at)
+        )
 
-        A run on this host whose pid is still alive is left alone, however old its heartbeat
-        (it may be stuck, not dead). A run on another host is judged by its heartbeat alone.
+    def _fail_running(self, row: Mapping, error: str, now: datetime) -> bool:
+        """Mark a RUNNING run FAILED, only if it is still RUNNING with the heartbeat we judged
+        (it may have woken up meanwhile); whether it was marked."""
+
+        def write(session: Session) -> int:
+            same_beat = (Run.heartbeat_at == row["heartbeat_at"]) if row["heartbeat_at"] is not None \
+                else Run.heartbeat_at.is_(None)
+            return session.execute(
+                sa.update(Run)
+                .where(Run.id == row["id"], Run.status == RunStatus.RUNNING.value, same_beat)
+                .values(status=RunStatus.FAILED.value, ended_at=now, error=error)
+            ).rowcount
+
+        return bool(self._write(write))
+
+    @staticmethod
+    def _last_beat(row: Mapping) -> datetime:
+        return row["heartbeat_at"] or row["started_at"] or row["created_at"]
+
+    @classmethod
+    def _gone(cls, row: Mapping) -> str:
+        last = cls._last_beat(row).isoformat(timespec="seconds")
+        return f"its process {row['pid']} on {row['host']} is gone (last heartbeat {last} UTC)"
+
+    def reap(self, grace_s: float, *, now: datetime | None = None) -> list[dict]:
+        """Mark FAILED every RUNNING run whose process is gone; returns those runs (id, name,
+        host, pid, heartbeat_at).
+
+        On this host the pid decides at once (see :mod:`processes`): a dead process, or a pid
+        now held by a later process, is reaped whatever the heartbeat's age; a live process is
+        left alone however old its heartbeat (it may be stuck, not dead). A run of another
+        host is judged by its heartbeat alone: reaped once older than ``grace_s`` seconds.
         """
         if grace_s < 0:
             raise UsageError("the grace period must be >= 0 seconds")
         now = now or utcnow()
         cutoff = now - timedelta(seconds=grace_s)
-        here = socket.gethostname()
-        stale = self._read(
-            sa.select(Run.id, Run.name, Run.host, Run.pid, Run.heartbeat_at, Run.started_at)
-            .where(Run.status == RunStatus.RUNNING.value,
-                   sa.func.coalesce(Run.heartbeat_at, Run.started_at, Run.created_at) < cutoff)
-            .order_by(Run.created_at)
-        )
         reaped = []
-        for row in stale:
-            if row["host"] == here and row["pid"] and pid_alive(row["pid"]):
+        for row in self._running_rows():
+            state = run_process_state(row["host"], row["pid"], row["heartbeat_at"])
+            if state is ProcessState.ALIVE:
                 continue
-            last = row["heartbeat_at"] or row["started_at"]
-            error = (f"reaped: no heartbeat since {last.isoformat(timespec='seconds')} UTC "
-                     f"(grace {grace_s:g} s) and its process ({row['host']}, pid {row['pid']}) is gone")
-
-            def write(session: Session, row=row, error=error) -> int:
-                # Only if it is still RUNNING with the heartbeat we judged (it may have woken up).
-                return session.execute(
-                    sa.update(Run)
-                    .where(Run.id == row["id"], Run.status == RunStatus.RUNNING.value,
-                           (Run.heartbeat_at == row["heartbeat_at"]) if row["heartbeat_at"] is not None
-                           else Run.heartbeat_at.is_(None))
-                    .values(status=RunStatus.FAILED.value, ended_at=now, error=error)
-                ).rowcount
-
-            if self._write(write):
+            if state is ProcessState.GONE:
+                error = f"reaped: {self._gone(row)}"
+            elif self._last_beat(row) < cutoff:
+                last = self._last_beat(row).isoformat(timespec="seconds")
+                error = (f"reaped: no heartbeat since {last} UTC (grace {grace_s:g} s) and its process "
+                         f"({row['host']}, pid {row['pid']}) is gone")
+            else:
+                continue
+            if self._fail_running(row, error, now):
                 reaped.append({k: row[k] for k in ("id", "name", "host", "pid", "heartbeat_at")})
         return reaped
+
+    def release_run(self, run_id: str) -> str | None:
+        """Free a RUNNING run whose process is gone, so it can be resumed: mark it FAILED
+        (``error``: "its process N on HOST is gone ...") and return one line saying so.
+
+        Returns None for a run that is not RUNNING (nothing to free). Raises
+        :class:`RunStillRunning`, naming the host and pid, when the process is alive on this
+        host, or when the run belongs to another host (only its heartbeat can tell there:
+        ``peecctl runs reap --grace``). ``peecctl train --resume`` and sweeps' ``--resume``
+        call this first.
+        """
+        self._require_run(run_id)
+        rows = self._running_rows(Run.id == run_id)
+        if not rows:
+            return None
+        row = rows[0]
+        label = f"run {run_id} ({row['name']})"
+        state = run_process_state(row["host"], row["pid"], row["heartbeat_at"])
+        if state is ProcessState.ALIVE:
+            raise RunStillRunning(
+                f"{label} is RUNNING in process {row['pid']} on {row['host']} (this host), which is alive: "
+                f"stop it with `kill {row['pid']}` (the run then ends KILLED), then resume it; "
+                f"`peecctl runs reap` leaves a run alone while its process lives")
+        if state is ProcessState.ELSEWHERE:
+            age = max(0, int((utcnow() - self._last_beat(row)).total_seconds()))
+            raise RunStillRunning(
+                f"{label} is RUNNING on host {row['host'] or '(not recorded)'} (pid {row['pid']}, last heartbeat "
+                f"{age} s ago), which this host cannot check: stop it there, or once that process is gone "
+                f"release it with `peecctl runs reap --grace {age}{self.db_hint}`, then resume it")
+        gone = self._gone(row)
+        if not self._fail_running(row, gone, utcnow()):
+            raise UsageError(f"{label} changed while checking its process; look at `peecctl runs show {run_id}`")
+        return f"{label} was RUNNING, but {gone}: marked it FAILED"
 
     # -- metrics --------------------------------------------------------------------------
 
@@ -913,19 +1013,3 @@ class Store:
         frame = _typed(pd.DataFrame(rows, columns=ARTIFACT_COLUMNS), ints=["size", "step"])
         return _time_frame(frame, ["created_at"])
 
-
-def pid_alive(pid: int) -> bool:
-    """Whether process ``pid`` on this host exists and is not a zombie."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # exists, owned by someone else
-        return True
-    except OSError:
-        return False
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return True  # no /proc (macOS): kill(0) is all we know
-    return stat.rsplit(")", 1)[-1].split()[0] != "Z"
