@@ -21,6 +21,7 @@ READERS = [
     ["eval", "r1"],
     ["report", "--runs", "r1"],
     ["crossplay", "--experiment", "table1"],
+    ["panel", "--experiment", "table1"],
     ["sensitivity", "shooting-radius", "r1"],
     ["sensitivity", "speed-ratio", "r1"],
     ["sensitivity", "uncertainty", "r1"],
