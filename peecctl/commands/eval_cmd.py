@@ -10,8 +10,9 @@ import typer
 from peecctl.commands._common import JsonFlag, SetOverrides, open_store, print_json, render
 from peecctl.core.config import from_dict
 from peecctl.core.errors import UsageError
+from peecctl.core.metrics import METRIC_NAMES
 
-METRIC_ROWS = ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "D_comm", "BIAC", "T_len", "S_P", "S_E")
+#: The columns of the --experiment table (one row per run); --json has every metric of METRIC_NAMES.
 SUMMARY_METRICS = ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "T_len")
 
 
@@ -55,7 +56,7 @@ def evaluate_run(
         summary, metrics = _evaluate_one(store, run_id, episodes, eval_seed, set_ or (), checkpoint, device)
         summaries.append(summary)
         if not as_json and experiment is None:
-            rows = [{"metric": name, "value": metrics[name].display(), "n": metrics[name].n} for name in METRIC_ROWS]
+            rows = [{"metric": name, "value": metrics[name].display(), "n": metrics[name].n} for name in METRIC_NAMES]
             render(rows, as_json=False, title=f"run {run_id} on {summary['eval_set']} "
                    f"(checkpoint at {summary['checkpoint']} episodes, {summary['seconds']:.1f} s)")
     if as_json:
@@ -91,5 +92,5 @@ def _evaluate_one(store, run_id: str, episodes, eval_seed, overrides, checkpoint
     metrics = compute_metrics(records, width=config.game.width)
     summary = {"run": run_id, "method": method_label(config), "eval_set": eval_set, "checkpoint": step,
                "episodes": len(records), "seconds": round(seconds, 3),
-               **{name: metrics[name].as_dict() for name in SUMMARY_METRICS}}
+               **{name: metrics[name].as_dict() for name in METRIC_NAMES}}
     return summary, metrics
