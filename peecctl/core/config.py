@@ -15,6 +15,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,13 +29,20 @@ else:  # pragma: no cover
 from peecctl.core.errors import ConfigError
 
 Range = tuple[float, float]
+Names = tuple[str, ...]  # a list of names, each one of the field's choices (TOML array or "a,b")
+
+#: The derived features a player's internal state may carry (SPEC section 3; peecctl/core/features.py).
+DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading")
+#: The reference evaders a learner may train against (SPEC 4b; peecctl/core/agents/reference.py).
+TRAINING_REFERENCE_EVADERS = ("flee", "random-steering")
 
 KNOT = 1852.0 / 3600.0  # m/s
 
 
-def _field(default: Any, doc: str, *, gt=None, ge=None, le=None, lt=None, choices=None):
-    """A config field with its documentation and allowed range."""
-    meta = {"doc": doc, "gt": gt, "ge": ge, "le": le, "lt": lt, "choices": choices}
+def _field(default: Any, doc: str, *, gt=None, ge=None, le=None, lt=None, choices=None, pattern=None):
+    """A config field with its documentation and allowed range (``pattern``: a regular expression
+    a string must match whole, given as (regex, how to describe it))."""
+    meta = {"doc": doc, "gt": gt, "ge": ge, "le": le, "lt": lt, "choices": choices, "pattern": pattern}
     if isinstance(default, (list, dict)) or dataclasses.is_dataclass(default):
         return field(default_factory=lambda: default, metadata=meta)
     return field(default=default, metadata=meta)
@@ -96,8 +104,17 @@ class TD3Config:
         ge=0,
     )
     warmup_steps: int = _field(
-        25_000, "transitions (all lanes together) acted with uniform random steering before the first update", ge=0
+        25_000, "transitions (all lanes together) acted with the warm-up steering (td3.warmup) before the first update",
+        ge=0,
     )
+    warmup: str = _field(
+        "uniform",
+        "steering during the warm-up: uniform (a ~ U(-1, 1), the paper's TD3) or reference (the reference player's "
+        "steering plus Gaussian td3.warmup_noise: the pursuer steers as the scripted pursuer, the evader as flee, so "
+        "the replay holds captures and escapes from the start)",
+        choices=("uniform", "reference"),
+    )
+    warmup_noise: float = _field(0.2, "std of the Gaussian noise on the reference warm-up steering", ge=0)
     update_every: int = _field(
         512, "transitions added to the replay (all lanes together) per TD3 update (critic step)", ge=1
     )
@@ -122,6 +139,13 @@ class PPOConfig:
     entropy_coef: float = _field(0.01, "weight of the Bernoulli entropy bonus", ge=0)
     value_coef: float = _field(0.5, "weight of the value loss", ge=0)
     max_grad_norm: float = _field(0.5, "gradient norm clip, per network (policy, value)", gt=0)
+    initial_query_probability: float = _field(
+        0.0,
+        "P(q = 1) the query policy starts at in every state (SHADOW's PPO, MultiHead PPO's query head; P-DQN and "
+        "HyAR draw their random discrete actions with it): the output layer's bias is set to logit(p) and its "
+        "weights scaled by 0.01. 0 keeps PyTorch's default initialisation (P near 0.5, as the paper)",
+        ge=0, lt=1,
+    )
 
 
 @dataclass
@@ -203,6 +227,14 @@ class AgentConfig:
         "or none (a feed-forward layer of equal width)",
         choices=("lstm", "none"),
     )
+    features: Names = _field(
+        (),
+        "derived features appended to this player's internal state, functions of its other fields only "
+        "(SPEC section 3; docs/learning.md): bearing (cos, sin of the estimate in the player's frame), distance "
+        "(to the estimate / W), shot_probability (2^(-d/r_sh) at that distance), opponent_heading (cos, sin of the "
+        "last observed opponent heading relative to the player's); [] for none",
+        choices=DERIVED_FEATURE_NAMES,
+    )
     hidden_dim: int = _field(256, "hidden width of every network", ge=1)
     lr: float = _field(3e-4, "learning rate of every optimiser", gt=0)
     gamma: float = _field(0.99, "discount factor", gt=0, le=1)
@@ -240,6 +272,30 @@ class AgentsConfig:
 
 
 @dataclass
+class OpponentsConfig:
+    """Whom each learner meets during co-training (SPEC section 4 leaves it open; the paper: always
+    the co-trained opponent). Lanes are assigned at each episode start; docs/learning.md."""
+
+    reference_episodes: int = _field(
+        0,
+        "training episodes at the start in which the learners meet reference players only: half the lanes the "
+        "learned pursuer against opponents.reference_evader, half opponents.reference_pursuer against the learned "
+        "evader (0: co-trained from the start, the paper)", ge=0)
+    reference_fraction: float = _field(
+        0.0, "after those episodes, the share of lanes in which a learner meets a reference player (half for "
+             "each learner); the rest co-train", ge=0, le=1)
+    reference_pursuer: str = _field(
+        "scripted-k40", "the reference pursuer the learned evader meets",
+        pattern=(r"scripted-k\d+", "scripted-kK with K >= 0 (the scripted pursuer that queries every K steps)"))
+    reference_evader: str = _field(
+        "random-steering", "the reference evader the learned pursuer meets", choices=TRAINING_REFERENCE_EVADERS)
+    past_fraction: float = _field(
+        0.0, "share of lanes in which a learner meets a past checkpoint of its opponent (half for each learner), "
+             "drawn from the last opponents.past_pool validation checkpoints, redrawn at every validation", ge=0, le=1)
+    past_pool: int = _field(4, "how many of the latest validation checkpoints the past opponents are drawn from", ge=1)
+
+
+@dataclass
 class TrainingConfig:
     """The co-training protocol (SPEC section 4)."""
 
@@ -250,6 +306,12 @@ class TrainingConfig:
     parallel_episodes: int = _field(256, "training episodes played at once (lanes of the batched game); the TD3 and PPO schedules in docs/learners.md assume 256", ge=1)
     max_loss: float = _field(1e6, "a loss above this (or NaN) stops the run as FAILED, naming the network", gt=0)
     torch_threads: int = _field(0, "torch CPU threads (0: one per core)", ge=0)
+    curriculum_episodes: int = _field(
+        0, "speed-ratio curriculum: over this many training episodes the upper bound of rho rises linearly from "
+           "training.curriculum_speed_ratio to game.speed_ratio's (0: no curriculum)", ge=0)
+    curriculum_speed_ratio: float = _field(
+        1.0, "the upper bound of rho at the start of the curriculum (clipped into game.speed_ratio)", gt=0)
+    opponents: OpponentsConfig = _section(OpponentsConfig, "whom the learners meet during training")
 
 
 @dataclass
@@ -310,6 +372,8 @@ def _hints(cls) -> dict[str, Any]:
 
 
 def _describe_range(meta: dict) -> str:
+    if meta.get("pattern"):
+        return meta["pattern"][1]
     if meta.get("choices"):
         return "one of " + ", ".join(meta["choices"])
     parts = []
@@ -356,7 +420,19 @@ def _coerce(key: str, value: Any, tp: Any, meta: dict) -> Any:
             raise ConfigError(f"{key} = {value!r} must be a string ({_describe_range(meta)})")
         if meta.get("choices") and value not in meta["choices"]:
             raise ConfigError(f"{key} = {value!r} is not allowed: {_describe_range(meta)}")
+        if meta.get("pattern") and not re.fullmatch(meta["pattern"][0], value):
+            raise ConfigError(f"{key} = {value!r} is not allowed: {_describe_range(meta)}")
         return value
+    if tp == Names:
+        items = [v.strip() for v in value.split(",") if v.strip()] if isinstance(value, str) else value
+        if not isinstance(items, (list, tuple)) or not all(isinstance(v, str) for v in items):
+            raise ConfigError(f"{key} = {value!r} must be a list of names ({_describe_range(meta)})")
+        bad = [v for v in items if meta.get("choices") and v not in meta["choices"]]
+        if bad:
+            raise ConfigError(f"{key}: {bad[0]!r} is not allowed: {_describe_range(meta)}")
+        if len(set(items)) != len(items):
+            raise ConfigError(f"{key} = {value!r} names an item twice")
+        return tuple(items)
     if tp == Range:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             low = high = value

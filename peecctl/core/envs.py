@@ -36,6 +36,7 @@ from gymnasium.vector.utils import batch_space
 
 from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
 from peecctl.core.config import PEECConfig
+from peecctl.core.features import feature_bounds
 from peecctl.core.game import OUTCOME_NAMES, PEECGame, StepInfo
 from peecctl.core.mediator import OBSERVATION_DIM, Mediator, observation_bounds
 
@@ -55,9 +56,17 @@ def _pins(options: dict | None) -> dict:
     return {_PIN_KEYS[k]: v for k, v in options.items()}
 
 
-def _observation_space(config: PEECConfig) -> spaces.Box:
+def _features(config: PEECConfig) -> dict[str, tuple[str, ...]]:
+    """Each player's derived features (``agents.<player>.features``), for the Mediator."""
+    return {role: tuple(getattr(config.agents, role).features) for role in ("pursuer", "evader")}
+
+
+def _observation_space(config: PEECConfig, player: str) -> spaces.Box:
+    """SPEC's 18 fields, then the player's derived features."""
     low, high = observation_bounds(config.game)
-    return spaces.Box(low, high, shape=(OBSERVATION_DIM,), dtype=np.float32)
+    feature_low, feature_high = feature_bounds(_features(config)[player])
+    low, high = np.concatenate([low, feature_low]), np.concatenate([high, feature_high])
+    return spaces.Box(low, high, shape=(OBSERVATION_DIM + len(feature_low),), dtype=np.float32)
 
 
 def _step_info(game: PEECGame, info: StepInfo, i: int) -> dict[str, Any]:
@@ -87,8 +96,8 @@ class _PEECEnv(gym.Env):
     def __init__(self, config: PEECConfig | None = None):
         self.config = config or PEECConfig()
         self.game = PEECGame(1, self.config.game, self.config.rewards)
-        self.mediator = Mediator(self.game)
-        self.observation_space = _observation_space(self.config)
+        self.mediator = Mediator(self.game, _features(self.config))
+        self.observation_space = _observation_space(self.config, self.player)
         self._obs = None  # (pursuer obs, evader obs), each (1, 18)
 
     def _info(self) -> dict[str, Any]:
@@ -167,8 +176,8 @@ class _PEECVectorEnv(VectorEnv):
         self.config = config or PEECConfig()
         self.num_envs = num_envs
         self.game = PEECGame(num_envs, self.config.game, self.config.rewards)
-        self.mediator = Mediator(self.game)
-        self.single_observation_space = _observation_space(self.config)
+        self.mediator = Mediator(self.game, _features(self.config))
+        self.single_observation_space = _observation_space(self.config, self.player)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._needs_reset = np.zeros(num_envs, dtype=bool)

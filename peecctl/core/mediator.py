@@ -12,48 +12,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from peecctl.core.config import GameConfig
+from peecctl.core.features import derived_features, observation_dim
+from peecctl.core.fields import (
+    FIELD,
+    OBSERVATION_DIM,
+    OBSERVATION_FIELDS,
+    SIGMA_MAX,
+    observation_bounds,
+)
 from peecctl.core.game import EVADER, PURSUER, PEECGame, StepInfo
 
-#: The internal state, one float per name, in this order (SPEC section 3).
-OBSERVATION_FIELDS = (
-    "own_x",            # x / W
-    "own_y",            # y / H
-    "own_cos_psi",
-    "own_sin_psi",
-    "opponent_x",       # last observed opponent position (at t0) / W, H
-    "opponent_y",
-    "opponent_cos_psi",
-    "opponent_sin_psi",
-    "elapsed",          # (t - t0) / T
-    "estimate_x",       # estimated current opponent position / W, H
-    "estimate_y",
-    "sigma",            # its uncertainty / W (0 when just observed)
-    "time",             # t / T
-    "observed_now",     # 1 if an observation arrived this step (and at t = 0)
-    "pursuer_speed",    # v_p / v_ref
-    "evader_speed",     # v_e / v_ref
-    "capture_radius",   # r_c / W
-    "shooting_radius",  # r_sh / W
-)
-OBSERVATION_DIM = len(OBSERVATION_FIELDS)
-FIELD = {name: i for i, name in enumerate(OBSERVATION_FIELDS)}
-#: sigma / W is clipped to this in observations (beyond the map diagonal it says nothing more).
-SIGMA_MAX = 2.0
-
-
-def observation_bounds(game: GameConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of every observation field, for a Gymnasium ``Box``."""
-    low = np.zeros(OBSERVATION_DIM, dtype=np.float32)
-    high = np.ones(OBSERVATION_DIM, dtype=np.float32)
-    for name in ("own_cos_psi", "own_sin_psi", "opponent_cos_psi", "opponent_sin_psi"):
-        low[FIELD[name]] = -1.0
-    high[FIELD["sigma"]] = SIGMA_MAX
-    high[FIELD["pursuer_speed"]] = 1.0
-    high[FIELD["evader_speed"]] = game.speed_ratio[1]
-    high[FIELD["capture_radius"]] = game.capture_radius / game.width
-    high[FIELD["shooting_radius"]] = game.shooting_radius[1] / game.width
-    return low, high
+__all__ = ["FIELD", "OBSERVATION_DIM", "OBSERVATION_FIELDS", "SIGMA_MAX", "Mediator", "OpponentEstimate",
+           "observation_bounds"]
 
 
 @dataclass
@@ -69,10 +39,15 @@ class Mediator:
 
     Observations happen at t = 0 (both know the start state) and after every query that the
     pursuer survives; then both players see the full state, so t0 is shared.
+
+    ``features`` maps "pursuer" / "evader" to the derived features
+    (:mod:`peecctl.core.features`) appended to that player's internal state (default: none).
     """
 
-    def __init__(self, game: PEECGame):
+    def __init__(self, game: PEECGame, features: dict[str, tuple[str, ...]] | None = None):
         self.game = game
+        features = features or {}
+        self.features = {role: tuple(features.get(role, ())) for role in ("pursuer", "evader")}
         n = game.num_episodes
         self.last_evader_state = np.zeros((n, 3))   # the pursuer's last observation of the evader
         self.last_pursuer_state = np.zeros((n, 3))  # the evader's last observation of the pursuer
@@ -133,16 +108,25 @@ class Mediator:
         pursuer_estimate: OpponentEstimate | None = None,
         evader_estimate: OpponentEstimate | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The internal states (B, OBSERVATION_DIM) of the pursuer and the evader, float32.
+        """The internal states (B, 18 + derived features) of the pursuer and the evader, float32.
 
         Without an estimate (opponent model off), the estimate is the last observed position
         with sigma 0. When the opponent was just observed (t = t0), the estimate is the
         observation itself with sigma 0, whatever a model says.
         """
         return (
-            self._build(PURSUER, self.last_evader_state, pursuer_estimate),
-            self._build(EVADER, self.last_pursuer_state, evader_estimate),
+            self._with_features("pursuer", self._build(PURSUER, self.last_evader_state, pursuer_estimate)),
+            self._with_features("evader", self._build(EVADER, self.last_pursuer_state, evader_estimate)),
         )
+
+    def observation_dim(self, role: str) -> int:
+        """Width of ``role``'s internal state: SPEC's 18 fields and its derived features."""
+        return observation_dim(self.features[role])
+
+    def _with_features(self, role: str, obs: np.ndarray) -> np.ndarray:
+        if not self.features[role]:
+            return obs
+        return np.concatenate([obs, derived_features(obs, self.features[role], self.game.config)], axis=1)
 
     def _build(self, player: int, last_opponent: np.ndarray, estimate: OpponentEstimate | None) -> np.ndarray:
         g, cfg = self.game, self.game.config

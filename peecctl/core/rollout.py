@@ -48,12 +48,18 @@ class Player(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool):
         """Evader: steering (B,). Pursuer: (steering (B,), query (B,)).
 
-        A player may also set ``sees_opponent = True``: its estimate is then the opponent's true
-        position (the oracle reference pursuer; see :func:`_estimate`)."""
+        A player may also set ``features`` (the derived features its internal state carries, see
+        :mod:`peecctl.core.features`; none by default) and ``sees_opponent = True`` (its estimate
+        is then the opponent's true position: the oracle reference pursuer, see :func:`_estimate`)."""
+
+
+def player_features(player: Player) -> tuple[str, ...]:
+    """The derived features a player's internal state carries (``player.features``; none by default)."""
+    return tuple(getattr(player, "features", ()))
 
 
 class ScriptedPlayer:
-    """A memoryless policy ``f(obs)`` as a :class:`Player` (no opponent model)."""
+    """A memoryless policy ``f(obs)`` as a :class:`Player` (no opponent model, no derived features)."""
 
     def __init__(self, policy):
         self.policy = policy
@@ -130,7 +136,7 @@ def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *,
     n = len(seeds)
     game = PEECGame(n, config.game, config.rewards)
     game.reset(seeds, **(pins or {}))
-    mediator = Mediator(game)
+    mediator = Mediator(game, features={"pursuer": player_features(pursuer), "evader": player_features(evader)})
     mediator.reset()
     pursuer.begin(n)
     evader.begin(n)

@@ -114,7 +114,7 @@ class CoTraining:
             player.explore = True
         self.game = PEECGame(lanes, config.game, config.rewards)
         self.shaping = any(agent.distance_shaping > 0 for agent in (config.agents.pursuer, config.agents.evader))
-        self.mediator = Mediator(self.game)
+        self.mediator = Mediator(self.game, features={role: p.features for role, p in self.players.items()})
         self.validation_seeds = episode_seeds(tc.seed, tc.validation_episodes, VALIDATION)
         # counters
         self.episodes_started = 0

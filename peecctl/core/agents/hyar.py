@@ -62,13 +62,13 @@ from peecctl.core.agents.networks import (
     autocast,
     build_seeded,
     learner_seeds,
+    random_discrete,
 )
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.agents.ppo import masked_mean
 from peecctl.core.agents.replay import SequenceBatch, SequenceReplay
 from peecctl.core.agents.td3 import RecurrentTD3
 from peecctl.core.config import AgentConfig, PEECConfig
-from peecctl.core.mediator import OBSERVATION_DIM
 
 DISCRETE_ACTIONS = 2  # k = 0: no query, k = 1: query
 STEER, QUERY, LATENT = 0, 1, 2  # columns of a replayed action: u, k, then the latent action
@@ -155,18 +155,25 @@ class HyARLearner(RecurrentTD3):
     # -- acting ------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def act(self, obs, explore: bool = True, uniform: bool = False):
+    def act(self, obs, explore: bool = True, uniform: bool = False, guide=None):
         """(u (B,) float32 in [-1, 1], k (B,) int64, latent action (B, A) float32) for obs (B, obs_dim).
 
-        ``uniform``: random k and u (the warm-up); the latent returned is then (E[k], the
-        encoding of u). The acting memory advances in every case.
+        ``uniform``: random k (:func:`random_discrete`, ``ppo.initial_query_probability``) and
+        u, uniform or ``guide`` (B,) plus Gaussian ``td3.warmup_noise`` (the warm-up); the
+        latent returned is then (E[k], the encoding of u). The acting memory advances in every case.
         """
         s = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
         out, self.hidden = self.actor(s[None], self.hidden)
         lanes = s.shape[0]
         if uniform:
-            k = torch.as_tensor(self.rng.integers(0, DISCRETE_ACTIONS, size=lanes), device=self.device)
-            u = torch.as_tensor(self.rng.uniform(-1.0, 1.0, size=(lanes, 1)), dtype=torch.float32, device=self.device)
+            k = random_discrete(self.rng, lanes, self.config.ppo.initial_query_probability, DISCRETE_ACTIONS)
+            k = torch.as_tensor(k, device=self.device)
+            if guide is None:
+                u = self.rng.uniform(-1.0, 1.0, size=(lanes, 1))
+            else:
+                u = np.clip(np.asarray(guide, np.float64)[:, None] + self.rng.normal(0.0, self.cfg.warmup_noise,
+                                                                                     size=(lanes, 1)), -1.0, 1.0)
+            u = torch.as_tensor(u, dtype=torch.float32, device=self.device)
             e = self.vae.embeddings()[k]
             latent = torch.cat([e, self.vae.to_unit(self.vae.encode(u, e, s)[0].float())], dim=-1)
         else:
@@ -302,10 +309,10 @@ class HyARPlayer(LearningPlayer):
             raise ValueError(f"HyAR is a pursuer method; role must be 'pursuer', not {role!r}")
         hyar_seed, model_seed = learner_seeds(seed, 2)
         super().__init__(role, config, device, model_seed, lanes)
-        self.hyar = HyARLearner(OBSERVATION_DIM, self.agent, device, seed=hyar_seed, lanes=lanes)
+        self.hyar = HyARLearner(self.obs_dim, self.agent, device, seed=hyar_seed, lanes=lanes)
         self.replay = None
         if learning:
-            self.replay = SequenceReplay(lanes, OBSERVATION_DIM, self.agent.replay_size,
+            self.replay = SequenceReplay(lanes, self.obs_dim, self.agent.replay_size,
                                          action_dim=self.hyar.replay_action_dim, device=device)
         self.td3_updates = 0
         self._last_latent = None  # the latent actions of the last act, for the replay
@@ -320,7 +327,9 @@ class HyARPlayer(LearningPlayer):
 
     def act(self, obs: np.ndarray, deterministic: bool):
         explore = self.explore and not deterministic
-        steer, query, self._last_latent = self.hyar.act(obs, explore=explore, uniform=explore and self.warming_up)
+        warm = explore and self.warming_up
+        steer, query, self._last_latent = self.hyar.act(obs, explore=explore, uniform=warm,
+                                                        guide=self.warmup_steering(obs) if warm else None)
         return steer, query
 
     def observe(self, obs, steer, query, reward, next_obs, terminated, truncated, episode_starts, valid) -> None:

@@ -69,6 +69,7 @@ from peecctl.core.agents.networks import (
     autocast,
     build_seeded,
     learner_seeds,
+    start_near_probability,
 )
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.agents.ppo import (
@@ -82,7 +83,6 @@ from peecctl.core.agents.ppo import (
 )
 from peecctl.core.agents.replay import EpisodeSequences
 from peecctl.core.config import AgentConfig, PEECConfig
-from peecctl.core.mediator import OBSERVATION_DIM
 
 RATIOS = ("joint", "separate")
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -182,6 +182,7 @@ class MultiHeadPPO(RecurrentPPO):
         hidden, memory = config.hidden_dim, config.memory
         policy, value_net = build_seeded(init_seed, lambda: (
             MultiHeadActor(obs_dim, hidden, memory, self.mh.log_std_init), SequenceNet(obs_dim, hidden, 1, memory)))
+        start_near_probability(policy.query_head, self.cfg.initial_query_probability)
         self.policy = policy.to(self.device)
         self.value_net = value_net.to(self.device)
         # One Adam over both networks, as RecurrentPPO (per-parameter, so the same as one each).
@@ -294,7 +295,7 @@ class MultiHeadPPOPlayer(LearningPlayer):
             raise ValueError(f"MultiHead PPO is a pursuer, not {role!r}")
         learner_seed, model_seed = learner_seeds(seed, 2)
         super().__init__(role, config, device, model_seed, lanes)
-        self.mhppo = MultiHeadPPO(OBSERVATION_DIM, self.agent, device, seed=learner_seed, lanes=lanes)
+        self.mhppo = MultiHeadPPO(self.obs_dim, self.agent, device, seed=learner_seed, lanes=lanes)
         self.rollout = self.mhppo.new_rollout() if learning else None
         self._last_act = None  # (q, pre_steer, logp_q, logp_u, value) of the last sampled act
 

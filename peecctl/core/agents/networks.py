@@ -183,6 +183,25 @@ class QNet(nn.Module):
         return self.q(features, action), hidden
 
 
+def start_near_probability(layer: nn.Linear, probability: float) -> None:
+    """Make a Bernoulli logit layer start near P = ``probability`` in every state: its weights
+    scaled by 0.01 and its bias set to logit(p). ``probability = 0`` leaves the layer as built
+    (PyTorch's default initialisation, P near 0.5)."""
+    if probability <= 0:
+        return
+    with torch.no_grad():
+        layer.weight.mul_(0.01)
+        layer.bias.fill_(float(np.log(probability / (1.0 - probability))))
+
+
+def random_discrete(rng: np.random.Generator, count: int, query_probability: float, actions: int = 2) -> np.ndarray:
+    """``count`` random discrete actions k in {0: no query, 1: query}: uniform (the default,
+    ``query_probability = 0``), or k = 1 with probability ``query_probability``."""
+    if query_probability <= 0:
+        return rng.integers(0, actions, size=count)
+    return (rng.random(count) < query_probability).astype(np.int64)
+
+
 def autocast(device: torch.device, amp: str):
     """The autocast context of an update: bf16 when ``amp == "bf16"``, else a no-op (fp32)."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp == "bf16")

@@ -67,13 +67,13 @@ from peecctl.core.agents.networks import (
     autocast,
     build_seeded,
     learner_seeds,
+    random_discrete,
     reset_memory,
 )
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.agents.ppo import masked_mean
 from peecctl.core.agents.replay import SequenceBatch, SequenceReplay
 from peecctl.core.config import AgentConfig, PEECConfig
-from peecctl.core.mediator import OBSERVATION_DIM
 
 NUM_ACTIONS = 2  # k = 0: no query, k = 1: query
 PARAM_DIM = 2    # one steering parameter per discrete action: (u_0, u_1)
@@ -171,12 +171,14 @@ class RecurrentPDQN:
         self.rng.bit_generator.state = state["rng"]
 
     @torch.no_grad()
-    def act(self, obs, explore: bool = True, uniform: bool = False, epsilon: float = 0.0):
+    def act(self, obs, explore: bool = True, uniform: bool = False, epsilon: float = 0.0, guide=None):
         """(steer (B,), k (B,), u (B, 2)) for the observations (B, obs_dim) of B running episodes.
 
         Greedy: k = argmax_k Q(history, u), u = clip(x(history)); ``explore`` adds Gaussian
         ``parameter_noise`` to u and draws k uniformly with probability ``epsilon``;
-        ``uniform`` (the warm-up) draws k and u uniformly. Both memories advance every call.
+        ``uniform`` (the warm-up) draws k and u uniformly, or u = ``guide`` (B,) plus Gaussian
+        ``td3.warmup_noise`` (a reference warm-up). Random k are drawn by :func:`random_discrete`
+        with ``ppo.initial_query_probability``. Both memories advance every call.
         """
         obs = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
         raw, self.actor_hidden = self.actor(obs[None], self.actor_hidden)
@@ -185,14 +187,19 @@ class RecurrentPDQN:
         k = q[0].float().argmax(dim=-1).cpu().numpy()
         u = u[0].float().cpu().numpy()  # fp32 also under an evaluation's autocast
         lanes = len(k)
+        p_query = self.config.ppo.initial_query_probability
         if uniform:
-            k = self.rng.integers(0, NUM_ACTIONS, size=lanes)
-            u = self.rng.uniform(LOW, HIGH, size=u.shape)
+            k = random_discrete(self.rng, lanes, p_query, NUM_ACTIONS)
+            if guide is None:
+                u = self.rng.uniform(LOW, HIGH, size=u.shape)
+            else:
+                noise = self.rng.normal(0.0, self.td3.warmup_noise, size=u.shape)
+                u = np.clip(np.asarray(guide, np.float64)[:, None] + noise, LOW, HIGH)
         elif explore:
             if self.cfg.parameter_noise > 0:
                 u = np.clip(u + self.rng.normal(0.0, self.cfg.parameter_noise, size=u.shape), LOW, HIGH)
             if epsilon > 0:
-                k = np.where(self.rng.random(lanes) < epsilon, self.rng.integers(0, NUM_ACTIONS, size=lanes), k)
+                k = np.where(self.rng.random(lanes) < epsilon, random_discrete(self.rng, lanes, p_query, NUM_ACTIONS), k)
         k = k.astype(np.int64)
         u = u.astype(np.float32)
         return u[np.arange(lanes), k], k, u
@@ -301,8 +308,8 @@ class PDQNPlayer(LearningPlayer):
             raise ValueError(f"P-DQN plays the pursuer only, not {role!r}")
         pdqn_seed, model_seed = learner_seeds(seed, 2)
         super().__init__(role, config, device, model_seed, lanes)
-        self.pdqn = RecurrentPDQN(OBSERVATION_DIM, self.agent, device, seed=pdqn_seed, lanes=lanes)
-        self.replay = (SequenceReplay(lanes, OBSERVATION_DIM, self.agent.replay_size,
+        self.pdqn = RecurrentPDQN(self.obs_dim, self.agent, device, seed=pdqn_seed, lanes=lanes)
+        self.replay = (SequenceReplay(lanes, self.obs_dim, self.agent.replay_size,
                                       action_dim=REPLAY_ACTION_DIM, device=device) if learning else None)
         self.pdqn_updates = 0
         self._last_u = None  # (B, 2) parameters of the last exploring act, for the replay
@@ -324,8 +331,9 @@ class PDQNPlayer(LearningPlayer):
 
     def act(self, obs: np.ndarray, deterministic: bool):
         explore = self.explore and not deterministic
-        steer, k, u = self.pdqn.act(obs, explore=explore, uniform=explore and self.warming_up,
-                                    epsilon=self.epsilon if explore else 0.0)
+        warm = explore and self.warming_up
+        steer, k, u = self.pdqn.act(obs, explore=explore, uniform=warm, epsilon=self.epsilon if explore else 0.0,
+                                    guide=self.warmup_steering(obs) if warm else None)
         if explore:
             self._last_u = u
         return steer, k

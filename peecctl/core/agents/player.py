@@ -18,8 +18,10 @@ import numpy as np
 import torch
 
 from peecctl.core.agents.opponent_model import OpponentModel
+from peecctl.core.agents.reference import reference_steering
 from peecctl.core.agents.rules import observation_uniforms
 from peecctl.core.config import AgentConfig, PEECConfig
+from peecctl.core.features import observation_dim
 from peecctl.core.mediator import OpponentEstimate
 
 PLAYERS = ("pursuer", "evader")
@@ -46,11 +48,15 @@ class LearningPlayer:
         self.role = role
         self.config = config
         self.agent: AgentConfig = getattr(config.agents, role)
+        self.features = tuple(self.agent.features)  # derived features of its internal state (the Mediator appends them)
+        self.obs_dim = observation_dim(self.features)
         self.opponent_model = None
         if self.agent.opponent_model.enabled:
             self.opponent_model = OpponentModel(self.agent, config.game, device, seed=opponent_model_seed, lanes=lanes)
         self.explore = False  # training sets True: exploration noise, sampled actions, warm-up
         self.query_sampling_seed: int | None = None  # set: a Bernoulli query policy samples q when not exploring
+        # td3.warmup = reference: the reference player's steering guides the warm-up (SPEC 4b)
+        self.warmup_policy = reference_steering(role, config.game) if self.agent.td3.warmup == "reference" else None
         self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
         self.transitions = 0  # valid transitions observed so far (all lanes)
         self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates
@@ -90,6 +96,10 @@ class LearningPlayer:
 
     def act(self, obs: np.ndarray, deterministic: bool):
         raise NotImplementedError
+
+    def warmup_steering(self, obs: np.ndarray) -> np.ndarray | None:
+        """The steering (B,) a reference warm-up follows (before its noise), or None: uniform warm-up."""
+        return None if self.warmup_policy is None else self.warmup_policy(obs)
 
     def query_uniforms(self, obs: np.ndarray) -> np.ndarray | None:
         """The uniforms a sampled evaluation query draws q ~ Bernoulli(P(q = 1)) from (hashed from

@@ -58,6 +58,7 @@ from peecctl.core.agents.networks import (
     reset_lanes,
     reset_memory,
     select_lanes,
+    start_near_probability,
 )
 from peecctl.core.agents.replay import EpisodeSequences, split_into_sequences
 from peecctl.core.config import AgentConfig
@@ -202,6 +203,7 @@ class RecurrentPPO:
         policy, value_net = build_seeded(
             init_seed, lambda: (SequenceNet(obs_dim, hidden, 1, memory), SequenceNet(obs_dim, hidden, 1, memory))
         )
+        start_near_probability(policy.head[-1], self.cfg.initial_query_probability)
         self.policy = policy.to(self.device)
         self.value_net = value_net.to(self.device)
         self.optimizer = adam([*self.policy.parameters(), *self.value_net.parameters()], lr=config.lr)

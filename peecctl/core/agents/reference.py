@@ -103,6 +103,17 @@ def reference_player(name: str, game: GameConfig | None = None) -> ScriptedPlaye
     return ScriptedPlayer(RandomSteeringEvader(RANDOM_STEERING_SEED))
 
 
+def reference_steering(role: str, game: GameConfig | None = None):
+    """``obs (B, obs_dim) -> steering (B,)`` of the role's reference player: the scripted pursuer's
+    pursuit of the estimate, or the flee evader (the steering of a reference warm-up, td3.warmup)."""
+    if role == "pursuer":
+        pursue = ScriptedPursuer(0, game)
+        return lambda obs: pursue(obs)[0]
+    if role == "evader":
+        return ScriptedEvader()
+    raise ValueError(f"role must be pursuer or evader, not {role!r}")
+
+
 def parse_ks(text: str) -> tuple[int, ...]:
     """``"0,10,40"`` -> (0, 10, 40): distinct integers >= 0, in the order given."""
     parts = [p.strip() for p in str(text).split(",") if p.strip()]

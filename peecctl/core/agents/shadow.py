@@ -8,7 +8,8 @@ periodic communication).
 
 Learning schedule (per player, counted in valid transitions of all lanes):
 
-- TD3: uniform random steering for the first ``td3.warmup_steps`` transitions, then one
+- TD3: the warm-up steering (``td3.warmup``: uniform, or the reference player's plus noise) for
+  the first ``td3.warmup_steps`` transitions, then one
   update (a critic step; the actor every ``policy_delay``-th) per ``td3.update_every``;
 - PPO: an update whenever its rollout of ``ppo.rollout_steps`` steps per lane is full;
 - opponent model: an update whenever ``opponent_model.sequence_length`` steps are recorded.
@@ -24,7 +25,6 @@ from peecctl.core.agents.ppo import RecurrentPPO
 from peecctl.core.agents.replay import SequenceReplay
 from peecctl.core.agents.td3 import RecurrentTD3
 from peecctl.core.config import PEECConfig
-from peecctl.core.mediator import OBSERVATION_DIM
 
 
 class ShadowPlayer(LearningPlayer):
@@ -39,13 +39,13 @@ class ShadowPlayer(LearningPlayer):
                  query_rule=None, learning: bool = True):
         nav_seed, query_seed, model_seed = learner_seeds(seed, 3)
         super().__init__(role, config, device, model_seed, lanes)
-        self.navigation = RecurrentTD3(OBSERVATION_DIM, self.agent, device, seed=nav_seed, lanes=lanes)
-        self.replay = SequenceReplay(lanes, OBSERVATION_DIM, self.agent.replay_size, device=device) if learning else None
+        self.navigation = RecurrentTD3(self.obs_dim, self.agent, device, seed=nav_seed, lanes=lanes)
+        self.replay = SequenceReplay(lanes, self.obs_dim, self.agent.replay_size, device=device) if learning else None
         self.query_rule = query_rule if role == "pursuer" else None
         self.query = None
         self.rollout = None
         if role == "pursuer" and query_rule is None:
-            self.query = RecurrentPPO(OBSERVATION_DIM, self.agent, device, seed=query_seed, lanes=lanes)
+            self.query = RecurrentPPO(self.obs_dim, self.agent, device, seed=query_seed, lanes=lanes)
             self.rollout = self.query.new_rollout()
         self.td3_updates = 0
         self._last_query = None  # (q, logp, value) of the last act, for PPO's rollout
@@ -61,7 +61,8 @@ class ShadowPlayer(LearningPlayer):
 
     def act(self, obs: np.ndarray, deterministic: bool):
         explore = self.explore and not deterministic
-        steer = self.navigation.act(obs, explore=explore, uniform=explore and self.warming_up)
+        warm = explore and self.warming_up
+        steer = self.navigation.act(obs, explore=explore, uniform=warm, guide=self.warmup_steering(obs) if warm else None)
         if self.role == "evader":
             return steer
         if self.query is None:

@@ -13,7 +13,7 @@ Public API (B lanes = parallel episodes, W = burn_in + sequence_length):
 | call | shapes |
 |---|---|
 | ``RecurrentTD3(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1)`` | |
-| ``act(obs, explore=True, uniform=False) -> np.ndarray`` | obs (B, obs_dim) -> action (B,) in [-1, 1] |
+| ``act(obs, explore=True, uniform=False, guide=None) -> np.ndarray`` | obs (B, obs_dim) -> action (B,) in [-1, 1] |
 | ``reset_hidden(mask)`` | mask (B,) bool: lanes that start a new episode before the next ``act`` (all True with another B: a fresh memory of B lanes) |
 | ``sample(replay) -> SequenceBatch`` | batch_size sequences of W steps, with this learner's rng |
 | ``update(batch) -> dict`` | critic_loss, target_mean; actor_loss on every policy_delay-th call |
@@ -22,7 +22,8 @@ Public API (B lanes = parallel episodes, W = burn_in + sequence_length):
 | ``acting_state()`` / ``restore_acting_state(state)`` | the acting memory and rng, set aside and put back |
 
 ``act`` keeps the acting memory (B lanes) between calls; it runs with fp32 and no grad.
-``uniform=True`` (the warm-up) returns U(-1, 1) actions while the memory still advances.
+``uniform=True`` (the warm-up) returns U(-1, 1) actions, or ``guide`` plus noise, while the memory
+still advances.
 """
 
 from __future__ import annotations
@@ -116,11 +117,17 @@ class RecurrentTD3:
         self.rng.bit_generator.state = state["rng"]
 
     @torch.no_grad()
-    def act(self, obs, explore: bool = True, uniform: bool = False) -> np.ndarray:
-        """Steering a (B,) in [-1, 1] for the observations (B, obs_dim) of B running episodes."""
+    def act(self, obs, explore: bool = True, uniform: bool = False, guide=None) -> np.ndarray:
+        """Steering a (B,) in [-1, 1] for the observations (B, obs_dim) of B running episodes.
+
+        ``uniform`` (the warm-up): U(-1, 1), or with ``guide`` (B,) the guide plus Gaussian
+        ``td3.warmup_noise`` (a reference warm-up, ``td3.warmup = reference``)."""
         obs = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
         out, self.hidden = self.actor(obs[None], self.hidden)
         action = torch.tanh(out[0, :, 0].float()).cpu().numpy()
+        if uniform and guide is not None:
+            noise = self.rng.normal(0.0, self.cfg.warmup_noise, size=action.shape)
+            return np.clip(np.asarray(guide, np.float64) + noise, -1.0, 1.0).astype(np.float32)
         if uniform:
             return self.rng.uniform(-1.0, 1.0, size=action.shape).astype(np.float32)
         if explore and self.cfg.exploration_noise > 0:

@@ -1,0 +1,155 @@
+"""The learning recipe's fields (SPEC 4): derived features, initial query probability, reference warm-up."""
+
+import numpy as np
+import pytest
+
+from peecctl.core.agents.reference import reference_steering
+from peecctl.core.config import PEECConfig, load_config
+from peecctl.core.errors import ConfigError
+from peecctl.core.features import derived_features, feature_columns, observation_dim
+from peecctl.core.game import PEECGame
+from peecctl.core.mediator import FIELD, OBSERVATION_DIM, Mediator
+from peecctl.core.methods import build_players
+from peecctl.core.training import CoTraining
+
+GAME = PEECConfig().game
+
+
+def _obs(x, y, psi, est_x, est_y, r_sh_m=50.0, opp_psi=0.0):
+    obs = np.zeros((1, OBSERVATION_DIM), np.float32)
+    obs[0, FIELD["own_x"]], obs[0, FIELD["own_y"]] = x, y
+    obs[0, FIELD["own_cos_psi"]], obs[0, FIELD["own_sin_psi"]] = np.cos(psi), np.sin(psi)
+    obs[0, FIELD["estimate_x"]], obs[0, FIELD["estimate_y"]] = est_x, est_y
+    obs[0, FIELD["opponent_cos_psi"]], obs[0, FIELD["opponent_sin_psi"]] = np.cos(opp_psi), np.sin(opp_psi)
+    obs[0, FIELD["shooting_radius"]] = r_sh_m / GAME.width
+    return obs
+
+
+ALL = ("bearing", "distance", "shot_probability", "opponent_heading")
+
+
+def test_derived_features_match_hand_values():
+    # heading east, the estimate 100 m to the north: bearing +90 deg (on the left), r_sh 50 m, opponent heading west
+    f = derived_features(_obs(0.5, 0.5, 0.0, 0.5, 0.6, r_sh_m=50.0, opp_psi=np.pi), ALL, GAME)[0]
+    np.testing.assert_allclose(f, [0.0, 1.0, 0.1, 0.25, -1.0, 0.0], atol=1e-6)
+    # heading north, the estimate 300 m to the east: bearing -90 deg (on the right), 2^(-300/100)
+    f = derived_features(_obs(0.2, 0.2, np.pi / 2, 0.5, 0.2, r_sh_m=100.0, opp_psi=np.pi / 2), ALL, GAME)[0]
+    np.testing.assert_allclose(f, [0.0, -1.0, 0.3, 0.125, 1.0, 0.0], atol=1e-6)
+    # dead ahead; the estimate on the player itself gives bearing (1, 0)
+    np.testing.assert_allclose(derived_features(_obs(0.1, 0.1, np.pi / 4, 0.4, 0.4), ["bearing"], GAME)[0], [1, 0],
+                               atol=1e-6)
+    np.testing.assert_allclose(derived_features(_obs(0.1, 0.1, 1.0, 0.1, 0.1), ["bearing", "distance"], GAME)[0],
+                               [1, 0, 0], atol=1e-7)
+    assert feature_columns(["distance", "bearing"]) == ("bearing_cos", "bearing_sin", "distance")  # fixed order
+    assert observation_dim(ALL) == OBSERVATION_DIM + 6
+
+
+def test_the_mediator_appends_each_players_features_computed_from_its_other_fields_only():
+    game = PEECGame(64)
+    game.reset(np.arange(64))
+    mediator = Mediator(game, features={"pursuer": ("bearing", "shot_probability"), "evader": ("distance",)})
+    mediator.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        info = game.step(rng.uniform(-1, 1, 64), rng.uniform(-1, 1, 64), rng.random(64) < 0.1)
+        mediator.update(info)
+    obs_p, obs_e = mediator.observations()
+    assert obs_p.shape == (64, OBSERVATION_DIM + 3) and obs_e.shape == (64, OBSERVATION_DIM + 1)
+    np.testing.assert_array_equal(obs_p[:, OBSERVATION_DIM:],
+                                  derived_features(obs_p[:, :OBSERVATION_DIM], ("bearing", "shot_probability"), GAME))
+    np.testing.assert_array_equal(obs_e[:, OBSERVATION_DIM:], derived_features(obs_e[:, :OBSERVATION_DIM], ("distance",),
+                                                                               GAME))
+    plain = Mediator(game)
+    plain.load_state_dict(mediator.state_dict())
+    np.testing.assert_array_equal(plain.observations()[0], obs_p[:, :OBSERVATION_DIM])  # the 18 fields are unchanged
+
+
+def test_feature_config_default_lists_and_range_check():
+    assert PEECConfig().agents.pursuer.features == ()
+    assert load_config(None, ["agents.pursuer.features=bearing,distance"]).agents.pursuer.features == (
+        "bearing", "distance")
+    assert load_config(None, ['agents.evader.features=["distance"]']).agents.evader.features == ("distance",)
+    assert load_config(None, ["agents.evader.features=[]"]).agents.evader.features == ()
+    with pytest.raises(ConfigError, match="'heading' is not allowed: one of bearing"):
+        load_config(None, ["agents.pursuer.features=bearing,heading"])
+    with pytest.raises(ConfigError, match="twice"):
+        load_config(None, ["agents.pursuer.features=bearing,bearing"])
+    with pytest.raises(ConfigError, match="initial_query_probability"):
+        load_config(None, ["agents.pursuer.ppo.initial_query_probability=1"])
+    with pytest.raises(ConfigError, match="warmup"):
+        load_config(None, ["agents.pursuer.td3.warmup=scripted"])
+
+
+def test_players_act_on_the_wider_internal_state(tiny_config):
+    config = tiny_config("agents.pursuer.features=bearing,distance,shot_probability", "agents.evader.features=bearing")
+    players = build_players(config, lanes=8)
+    assert players["pursuer"].obs_dim == OBSERVATION_DIM + 4 and players["evader"].obs_dim == OBSERVATION_DIM + 2
+    trainer = CoTraining(config)
+    assert trainer.obs[0].shape[1] == OBSERVATION_DIM + 4 and trainer.obs[1].shape[1] == OBSERVATION_DIM + 2
+    for _ in range(40):
+        trainer.step()
+    assert trainer.pursuer.replay.obs.shape[-1] == OBSERVATION_DIM + 4
+    assert trainer.pursuer.td3_updates > 0
+
+
+def _query_rate(config, lanes=4000) -> float:
+    player = build_players(config, lanes=lanes)["pursuer"]
+    player.explore = True
+    obs = np.random.default_rng(1).random((lanes, player.obs_dim)).astype(np.float32)
+    _, query = player.act(obs, deterministic=False)
+    return float(np.mean(query))
+
+
+@pytest.mark.parametrize("p", [0.02, 0.2])
+def test_the_initial_query_probability_shows_in_the_first_rollout(p):
+    config = load_config(None, [f"agents.pursuer.ppo.initial_query_probability={p}", "agents.pursuer.hidden_dim=32"])
+    assert _query_rate(config) == pytest.approx(p, abs=4 * np.sqrt(p * (1 - p) / 4000) + 0.01)
+    mhppo = load_config(None, [f"agents.pursuer.ppo.initial_query_probability={p}", "agents.pursuer.hidden_dim=32",
+                               "method.name=mhppo"])
+    assert _query_rate(mhppo) == pytest.approx(p, abs=4 * np.sqrt(p * (1 - p) / 4000) + 0.01)
+
+
+def test_without_an_initial_query_probability_the_policy_starts_near_one_half():
+    assert _query_rate(load_config(None, ["agents.pursuer.hidden_dim=32"])) == pytest.approx(0.5, abs=0.1)
+
+
+def test_pdqn_draws_its_random_queries_with_the_initial_query_probability():
+    config = load_config(None, ["method.name=pdqn", "agents.pursuer.hidden_dim=16",
+                                "agents.pursuer.ppo.initial_query_probability=0.05"])
+    assert _query_rate(config) == pytest.approx(0.05, abs=0.02)  # the warm-up draws k
+    uniform = load_config(None, ["method.name=pdqn", "agents.pursuer.hidden_dim=16"])
+    assert _query_rate(uniform) == pytest.approx(0.5, abs=0.03)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.2])
+def test_a_reference_warm_up_fills_the_replay_with_the_reference_players_steering(tiny_config, noise):
+    config = tiny_config(*[f"agents.{p}.td3.{k}" for p in ("pursuer", "evader")
+                           for k in ("warmup=reference", f"warmup_noise={noise}", "warmup_steps=100000")])
+    trainer = CoTraining(config)
+    for _ in range(60):
+        trainer.step()
+    for role in ("pursuer", "evader"):
+        replay = trainer.players[role].replay
+        rows = replay.valid[: replay.stored_steps]
+        obs = replay.obs[: replay.stored_steps][rows]
+        actions = replay.actions[: replay.stored_steps][rows][:, 0]
+        guide = reference_steering(role, config.game)(obs)
+        residual = actions - guide
+        if noise == 0:
+            np.testing.assert_allclose(actions, guide, atol=1e-6)
+        else:
+            inside = np.abs(guide) < 0.5  # away from the clip at +-1
+            assert residual[inside].std() == pytest.approx(noise, rel=0.15)
+            assert abs(residual[inside].mean()) < 0.05
+
+
+def test_a_uniform_warm_up_is_uniform(tiny_config):
+    trainer = CoTraining(tiny_config("agents.evader.td3.warmup_steps=100000"))
+    for _ in range(60):
+        trainer.step()
+    replay = trainer.evader.replay
+    actions = replay.actions[: replay.stored_steps][replay.valid[: replay.stored_steps]][:, 0]
+    assert np.mean(np.abs(actions)) == pytest.approx(0.5, abs=0.05)
+    guide = reference_steering("evader", PEECConfig().game)(replay.obs[: replay.stored_steps][
+        replay.valid[: replay.stored_steps]])
+    assert np.corrcoef(actions, guide)[0, 1] < 0.2
