@@ -52,10 +52,10 @@ def watched_tables():
 
     tables: list[Table] = []
 
-    def watch(rows, *, as_json, title=None, columns=None):
+    def watch(rows, *, as_json, title=None, columns=None, **options):
         if not as_json:
             tables.append(Table(title or "", list(columns or (rows[0] if rows else [])), [dict(r) for r in rows]))
-        render(rows, as_json=as_json, title=title, columns=columns)
+        render(rows, as_json=as_json, title=title, columns=columns, **options)
 
     with pytest.MonkeyPatch.context() as patch:
         for info in pkgutil.iter_modules(package.__path__):
@@ -91,11 +91,11 @@ def assert_rows_in(table: Table, records: list[dict], keys: dict[str, str] | Non
         assert not missing, f"{table.title!r} shows {missing}, which its --json lacks"
 
 
-def shown_metric(metric: dict) -> str:
+def shown_metric(metric: dict, digits: int | None = None) -> str:
     """A metric as the tables print it ("0.500 ± 0.438", "—" when undefined), from its JSON fields."""
     if not metric["defined"]:
         return UNDEFINED
-    return f"{format_value(metric['value'])} ± {format_value(metric['ci95'])}"
+    return f"{format_value(metric['value'], digits)} ± {format_value(metric['ci95'], digits)}"
 
 
 def flatten(tree: dict, prefix: str = "") -> dict:
@@ -198,6 +198,21 @@ def test_crossplay(store):
             cell = {"defined": p_win["n"][i][j] > 0, "value": p_win["value"][i][j], "ci95": p_win["ci95"][i][j]}
             assert row[label].removesuffix(" *") == shown_metric(cell)
     assert " > ".join(data["order_all"]) in shown and " > ".join(data["order_own"]) in shown
+
+
+def test_panel(store):
+    db, _, _ = store
+    (table,), data, shown = tables_and_json(db, "panel", "a", "--episodes", EPISODES, "--ks", "0,40")
+    pursuers, evaders = [p["label"] for p in data["pursuers"]], [e["label"] for e in data["evaders"]]
+    corner, *rest = table.columns
+    assert table.column(corner) == pursuers and rest == evaders
+    for i, row in enumerate(table.rows):
+        for j, label in enumerate(evaders):
+            cell = data["cells"][i * len(evaders) + j]
+            assert (cell["pursuer"], cell["evader"]) == (pursuers[i], label)
+            assert row[label] == f"{shown_metric(cell['P_win'], 3)} / {shown_metric(cell['P_shot'], 3)}"
+    for verdict in data["verdicts"]:
+        assert verdict["sentence"] in shown
 
 
 @pytest.mark.parametrize("parameter, values", [("shooting-radius", "25,100"), ("speed-ratio", "1,2")])

@@ -218,3 +218,25 @@ def test_the_verdict_names_the_strongest_reference_beaten_and_the_first_not_beat
     by_opponent = {(v.role, v.opponent): v for v in result.by_opponent}
     assert by_opponent[("pursuer", "flee")].beats["reference"] == "scripted k=10"
     assert set(result.comparisons["opponent"]) >= {"all", "flee", "random steering", "learned"}
+
+
+def test_the_report_shows_the_stored_panel_and_says_how_to_make_one(cli, store_copy, tmp_path):
+    db, (run, other) = store_copy
+    for r in (run, other):
+        assert cli("--db", db, "eval", r, "--episodes", EPISODES).exit_code == 0
+    result = cli("--db", db, "report", "--runs", f"{run},{other}", "--json")
+    assert result.exit_code == 0, result.output
+    before = json.loads(result.stdout)["panel"]
+    assert before["runs"] == {} and len(before["missing"]) == 2 and before["hint"].startswith(f"peecctl panel {run}")
+    data = panel(cli, db, run)
+    out = tmp_path / "report.md"
+    result = cli("--db", db, "report", "--runs", f"{run},{other}", "--out", out, "--json")
+    assert result.exit_code == 0, result.output
+    after = json.loads(result.stdout)["panel"]
+    (label,) = after["runs"]
+    assert [v["sentence"] for v in after["runs"][label]["verdicts"]] == [v["sentence"] for v in data["verdicts"]]
+    assert after["runs"][label]["matrices"]["P_win"] == data["matrices"]["P_win"]
+    assert len(after["missing"]) == 1 and after["hint"] == f"peecctl panel {other} --db {db}"
+    text = out.read_text()
+    assert "## Against reference players" in text and "Learned pursuers, P_win" in text
+    assert data["verdicts"][0]["sentence"] in text and f"`peecctl panel {other}" in text

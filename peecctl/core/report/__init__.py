@@ -38,6 +38,7 @@ One module per part:
 ``table1``      Table 1, the significance table, the summary sentences
 ``dynamics``    learning phases (change points) and cumulative training rewards
 ``seeds``       across seeds: IQM and stratified bootstrap interval per configuration
+``panel``       against reference players: each run's stored ``peecctl panel`` cells and verdicts
 ``ablation``    the ablation view: configurations pooled, their tables and pairwise tests
 ``figures``     every figure (Agg canvas), :class:`Trajectory`
 ``cells``       markdown rows and number formats the sections share

@@ -11,6 +11,7 @@ from peecctl.core.metrics import compute_metrics
 from peecctl.core.report.ablation import ablation_summary
 from peecctl.core.report.data import Model, Report
 from peecctl.core.report.dynamics import _validation_curves, training_dynamics
+from peecctl.core.report.panel import reference_panels
 from peecctl.core.report.seeds import configurations, seed_summary
 from peecctl.core.report.selection import (
     _flat_params,
@@ -151,4 +152,5 @@ def build_report(
         sentences=summary_sentences(comparison, metrics, [m.label for m in models], ref.label, alpha),
         curves=curves, episodes=episodes, eval_set=common_set, notes=notes, source=display_url(store.url),
         title=title, alpha=alpha, ablation=ablation, dynamics=dynamics, seeds=seeds,
+        panels=reference_panels(store, models),
     )

@@ -13,6 +13,7 @@ from peecctl.core.stats import ALPHA
 if TYPE_CHECKING:
     from peecctl.core.report.ablation import AblationSummary
     from peecctl.core.report.dynamics import Dynamics
+    from peecctl.core.report.panel import ReferencePanels
     from peecctl.core.report.seeds import SeedSummary
 
 
@@ -60,6 +61,7 @@ class Report:
         source: where the runs came from (the store, shown in the header).
         title: the report's heading.
         alpha: FDR level of the significance marks.
+        panels: each run's stored reference panel (``peecctl panel``), or the runs without one.
     """
 
     models: list[Model]
@@ -77,3 +79,4 @@ class Report:
     ablation: AblationSummary | None = None
     dynamics: Dynamics | None = None
     seeds: SeedSummary | None = None
+    panels: ReferencePanels | None = None

@@ -26,6 +26,7 @@ from peecctl.core.report.figures import (
     plot_trajectories,
     plot_validation_curves,
 )
+from peecctl.core.report.panel import panel_section
 from peecctl.core.report.seeds import seeds_section
 from peecctl.core.report.table1 import significance_section, summary_section, table1_section
 
@@ -80,6 +81,7 @@ SECTIONS: tuple[Section, ...] = (
     table1_section,
     significance_section,
     summary_section,
+    panel_section,
     seeds_section,
     dynamics_lines,
     trajectories_lines,
