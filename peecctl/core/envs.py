@@ -26,6 +26,7 @@ once per step on the whole batch (B, 18) and returns (B,) steering (and (B,) que
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -46,18 +47,34 @@ _PIN_KEYS = {"pursuer": "pursuer_state", "evader": "evader_state",
              "speed_ratio": "speed_ratio", "shooting_radius": "shooting_radius"}
 
 
-def _pins(options: dict | None) -> dict:
-    """Reset options -> keyword arguments of ``PEECGame.reset``."""
+def _pins(options: dict | None, strict: bool = True) -> dict:
+    """Reset options -> keyword arguments of ``PEECGame.reset``.
+
+    An unknown key is a ValueError, or with ``strict=False`` a warning and ignored (PettingZoo's
+    API test resets with options of its own)."""
     options = options or {}
     unknown = set(options) - set(_PIN_KEYS)
     if unknown:
-        raise ValueError(f"unknown reset options {sorted(unknown)}; valid: {sorted(_PIN_KEYS)}")
-    return {_PIN_KEYS[k]: v for k, v in options.items()}
+        message = f"unknown reset options {sorted(unknown)}; valid: {sorted(_PIN_KEYS)}"
+        if strict:
+            raise ValueError(message)
+        warnings.warn(message + " (ignored)", stacklevel=4)  # at the caller of reset()
+    return {_PIN_KEYS[k]: v for k, v in options.items() if k in _PIN_KEYS}
 
 
 def _observation_space(config: PEECConfig) -> spaces.Box:
     low, high = observation_bounds(config.game)
     return spaces.Box(low, high, shape=(OBSERVATION_DIM,), dtype=np.float32)
+
+
+def pursuer_action_space() -> spaces.Tuple:
+    """The pursuer's hybrid action: steering in [-1, 1] shape (1,), query in {0, 1}."""
+    return spaces.Tuple((spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32), spaces.Discrete(2)))
+
+
+def evader_action_space() -> spaces.Box:
+    """The evader's action: steering in [-1, 1] shape (1,)."""
+    return spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
 
 
 def _step_info(game: PEECGame, info: StepInfo, i: int) -> dict[str, Any]:
@@ -78,20 +95,24 @@ def _step_info(game: PEECGame, info: StepInfo, i: int) -> dict[str, Any]:
     }
 
 
-class _PEECEnv(gym.Env):
-    """One episode of the game with one player acting (see the module docstring)."""
+class SingleEpisode:
+    """One episode of the game (B = 1) and its Mediator, stepped with both players' actions.
 
-    metadata: dict[str, Any] = {"render_modes": []}
-    player = "pursuer"
+    What every single-episode view steps (the Gymnasium envs, the PettingZoo env), so the
+    reset, the step and the info dicts exist once.
+    """
 
     def __init__(self, config: PEECConfig | None = None):
         self.config = config or PEECConfig()
         self.game = PEECGame(1, self.config.game, self.config.rewards)
         self.mediator = Mediator(self.game)
-        self.observation_space = _observation_space(self.config)
-        self._obs = None  # (pursuer obs, evader obs), each (1, 18)
+        self.obs = None  # (pursuer obs, evader obs), each (1, 18); None before the first reset
 
-    def _info(self) -> dict[str, Any]:
+    def reset(self, episode_seed: int, options: dict | None = None, strict: bool = True) -> dict[str, Any]:
+        """Start the episode of ``episode_seed`` with ``options`` pinned; returns the reset info."""
+        self.game.reset([episode_seed], **_pins(options, strict))
+        self.mediator.reset()
+        self.obs = self.mediator.observations()
         g = self.game
         return {"state": {"pursuer": tuple(map(float, g.pursuer_state[0])),
                           "evader": tuple(map(float, g.evader_state[0]))},
@@ -100,27 +121,54 @@ class _PEECEnv(gym.Env):
                 "speed_ratio": float(g.speed_ratio[0]),
                 "shooting_radius": float(g.shooting_radius[0])}
 
+    def step(self, steer_pursuer, steer_evader, query) -> tuple[StepInfo, dict[str, Any]]:
+        """One step with both players' actions; returns the game's StepInfo and the step info dict."""
+        if self.obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        info = self.game.step(np.asarray(steer_pursuer, float).reshape(1), np.asarray(steer_evader, float).reshape(1),
+                              np.asarray(query).reshape(1).astype(int))
+        self.mediator.update(info)
+        self.obs = self.mediator.observations()
+        out = _step_info(self.game, info, 0)
+        out["speed_ratio"] = float(self.game.speed_ratio[0])
+        out["shooting_radius"] = float(self.game.shooting_radius[0])
+        return info, out
+
+
+class _PEECEnv(gym.Env):
+    """One episode of the game with one player acting (see the module docstring)."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+    player = "pursuer"
+
+    def __init__(self, config: PEECConfig | None = None):
+        self.episode = SingleEpisode(config)
+        self.config = self.episode.config
+        self.observation_space = _observation_space(self.config)
+
+    @property
+    def game(self) -> PEECGame:
+        return self.episode.game
+
+    @property
+    def mediator(self) -> Mediator:
+        return self.episode.mediator
+
+    @property
+    def _obs(self):
+        return self.episode.obs
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        episode_seed = int(self.np_random.integers(0, 2**62))
-        self.game.reset([episode_seed], **_pins(options))
-        self.mediator.reset()
-        self._obs = self.mediator.observations()
-        return self._own(self._obs)[0].copy(), self._info()
+        info = self.episode.reset(int(self.np_random.integers(0, 2**62)), options)
+        return self._own(self._obs)[0].copy(), info
 
     def _own(self, obs):
         return obs[0] if self.player == "pursuer" else obs[1]
 
     def _play(self, steer_p, steer_e, query):
-        if self._obs is None:
-            raise gym.error.ResetNeeded("call reset() before step()")
-        info = self.game.step(steer_p, steer_e, query)
-        self.mediator.update(info)
-        self._obs = self.mediator.observations()
+        info, out = self.episode.step(steer_p, steer_e, query)
         reward = info.reward_pursuer[0] if self.player == "pursuer" else info.reward_evader[0]
-        out = _step_info(self.game, info, 0)
-        out["speed_ratio"] = float(self.game.speed_ratio[0])
-        out["shooting_radius"] = float(self.game.shooting_radius[0])
         return (self._own(self._obs)[0].copy(), float(reward), bool(info.terminated[0]),
                 bool(info.truncated[0]), out)
 
@@ -133,12 +181,13 @@ class PEECPursuerEnv(_PEECEnv):
     def __init__(self, evader_policy=None, config: PEECConfig | None = None):
         super().__init__(config)
         self.evader_policy = evader_policy or ScriptedEvader()
-        self.action_space = spaces.Tuple((spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32), spaces.Discrete(2)))
+        self.action_space = pursuer_action_space()
 
     def step(self, action):
+        if self._obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
         steer, query = action
-        steer_e = np.asarray(self.evader_policy(self._obs[1][0]), dtype=float).reshape(1)
-        return self._play(np.asarray(steer, float).reshape(1), steer_e, np.asarray([int(query)]))
+        return self._play(steer, self.evader_policy(self._obs[1][0]), int(query))
 
 
 class PEECEvaderEnv(_PEECEnv):
@@ -149,12 +198,13 @@ class PEECEvaderEnv(_PEECEnv):
     def __init__(self, pursuer_policy=None, config: PEECConfig | None = None):
         super().__init__(config)
         self.pursuer_policy = pursuer_policy or ScriptedPursuer(30, self.config.game)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.action_space = evader_action_space()
 
     def step(self, action):
+        if self._obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
         steer_p, query = self.pursuer_policy(self._obs[0][0])
-        return self._play(np.asarray(steer_p, float).reshape(1), np.asarray(action, float).reshape(1),
-                          np.asarray([int(query)]))
+        return self._play(steer_p, action, int(query))
 
 
 class _PEECVectorEnv(VectorEnv):
@@ -218,7 +268,7 @@ class PEECPursuerVectorEnv(_PEECVectorEnv):
     """Vector form of ``peecctl/PEEC-Pursuer-v0``: actions ``(steering (B, 1), query (B,))``."""
 
     player = "pursuer"
-    single_action_space = spaces.Tuple((spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32), spaces.Discrete(2)))
+    single_action_space = pursuer_action_space()
 
     def __init__(self, num_envs: int = 1, evader_policy=None, config: PEECConfig | None = None):
         super().__init__(num_envs, config)
@@ -235,7 +285,7 @@ class PEECEvaderVectorEnv(_PEECVectorEnv):
     """Vector form of ``peecctl/PEEC-Evader-v0``: actions steering (B, 1)."""
 
     player = "evader"
-    single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+    single_action_space = evader_action_space()
 
     def __init__(self, num_envs: int = 1, pursuer_policy=None, config: PEECConfig | None = None):
         super().__init__(num_envs, config)
