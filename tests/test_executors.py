@@ -219,11 +219,13 @@ def test_ray_executor_runs_the_same_sweep_with_the_same_rows(swept, tmp_path):
 
     store, jobs, _ = swept
     other = Store(str(tmp_path / "ray.db"))
-    with RayExecutor() as pool:
-        summaries = run_sweep(other, "tiny", jobs, pool, progress=False)
-    assert [s["status"] for s in summaries] == ["FINISHED", "FINISHED", "FAILED"]
-    for job, summary in zip(jobs[:2], summaries[:2], strict=True):
-        old = store.runs(experiment="tiny").set_index("name").loc[job.name, "id"]
-        assert (store.metrics(old, key="validation/P_win")["value"].tolist()
-                == other.metrics(summary["run"], key="validation/P_win")["value"].tolist())
-        assert store.episodes(old)["outcome"].tolist() == other.episodes(summary["run"])["outcome"].tolist()
+    with RayExecutor() as pool:  # one good job and the failing one: as many as 2 cores run at once
+        summaries = run_sweep(other, "tiny", jobs[1:], pool, progress=False)
+    assert [s["status"] for s in summaries] == ["FINISHED", "FAILED"]
+    assert summaries[1]["error"].startswith("TrainingDiverged")
+    old = store.runs(experiment="tiny").set_index("name").loc[jobs[1].name, "id"]
+    new = summaries[0]["run"]
+    assert (store.metrics(old, key="validation/P_win")["value"].tolist()
+            == other.metrics(new, key="validation/P_win")["value"].tolist())
+    assert store.episodes(old)["outcome"].tolist() == other.episodes(new)["outcome"].tolist()
+    assert store.episodes(old)["pursuer_payoff"].tolist() == other.episodes(new)["pursuer_payoff"].tolist()

@@ -1,18 +1,69 @@
-"""Fixtures of the experiment-store tests: a real runs.db in a temporary folder, the CLI runner."""
+"""Fixtures of the experiment-store tests: a real runs.db in a temporary folder (and the same
+tests on a PostgreSQL server when one is given), the CLI runner.
+
+A test that takes ``store`` or ``db`` runs as ``[sqlite]``, and also as ``[postgresql]`` when
+``PEECCTL_TEST_POSTGRES_URL`` names a scratch database (everything in its public schema is
+dropped before and after each test; ``.ci/run`` starts a server and sets it). Without it only
+test_store_postgres.py's tests are reported, skipped with that reason. A test about the
+SQLite file itself (it takes ``db_path``, or is marked ``sqlite``) runs on SQLite only.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
 import pytest
+import sqlalchemy as sa
 from typer.testing import CliRunner
 
 from peecctl.cli import app
 from peecctl.core.store import Store
+
+POSTGRES_URL = os.environ.get("PEECCTL_TEST_POSTGRES_URL")
+NO_POSTGRES = ("no PostgreSQL server: set PEECCTL_TEST_POSTGRES_URL to a scratch database to run this "
+               "(.ci/run starts one)")
+
+
+def pytest_generate_tests(metafunc):
+    if "backend" not in metafunc.fixturenames:
+        return
+    backends = ["sqlite"]
+    sqlite_only = "db_path" in metafunc.fixturenames or metafunc.definition.get_closest_marker("sqlite")
+    if POSTGRES_URL and not sqlite_only:  # without a server, test_store_postgres.py says so, skipped
+        backends.append("postgresql")
+    metafunc.parametrize("backend", backends, indirect=True)
+
+
+def reset_postgres(url: str) -> None:
+    """Drop everything in the scratch database's public schema."""
+    engine = sa.create_engine(url)
+    with engine.begin() as conn:
+        conn.exec_driver_sql("DROP SCHEMA public CASCADE")
+        conn.exec_driver_sql("CREATE SCHEMA public")
+    engine.dispose()
+
+
+@pytest.fixture
+def backend(request) -> str:
+    return request.param
+
+
+@pytest.fixture
+def db(backend, tmp_path, monkeypatch):
+    """The database of the test: ``tmp_path/runs.db``, or the scratch PostgreSQL database, emptied
+    (its artifacts in ``tmp_path/artifacts``, as beside the SQLite file, child processes too)."""
+    if backend == "sqlite":
+        yield tmp_path / "runs.db"
+        return
+    monkeypatch.setenv("PEECCTL_ARTIFACTS", str(tmp_path / "artifacts"))
+    reset_postgres(POSTGRES_URL)
+    yield POSTGRES_URL
+    reset_postgres(POSTGRES_URL)
 
 
 @pytest.fixture(autouse=True)
@@ -28,8 +79,8 @@ def db_path(tmp_path: Path) -> Path:
 
 
 @pytest.fixture
-def store(db_path: Path):
-    with Store(db_path) as s:
+def store(db, tmp_path: Path):
+    with Store(db, artifacts=tmp_path / "artifacts") as s:
         yield s
 
 

@@ -1,4 +1,4 @@
-"""Several processes writing one runs.db at the same time lose nothing."""
+"""Several processes writing one runs.db (or one PostgreSQL database) at the same time lose nothing."""
 
 from __future__ import annotations
 
@@ -20,10 +20,10 @@ WRITER = """
 """
 
 
-def test_four_processes_writing_1000_metric_rows_each_lose_none(store, db_path, tmp_path, run_python):
+def test_four_processes_writing_1000_metric_rows_each_lose_none(store, db, tmp_path, run_python):
     run_id = store.create_run("concurrency")
     go = tmp_path / "go"
-    writers = [run_python(WRITER, db_path, run_id, w, 1000, go) for w in range(4)]
+    writers = [run_python(WRITER, db, run_id, w, 1000, go) for w in range(4)]
     for writer in writers:
         assert writer.stdout.readline().strip() == "ready", writer.stderr.read()
     go.touch()

@@ -119,8 +119,8 @@ CHILD_TRAINING = """
 """
 
 
-def test_sigterm_on_a_training_process_ends_its_run_killed_after_the_last_step_is_saved(store, db_path, run_python):
-    child = run_python(CHILD_TRAINING, db_path)
+def test_sigterm_on_a_training_process_ends_its_run_killed_after_the_last_step_is_saved(store, db, run_python):
+    child = run_python(CHILD_TRAINING, db)
     run_id = child.stdout.readline().strip()
     deadline = time.time() + 30
     while len(store.metrics(run_id)) < 5:
@@ -149,8 +149,8 @@ CHILD_CRASH = """
 """
 
 
-def test_reap_fails_a_run_whose_heartbeat_is_stale_and_whose_process_is_gone(store, db_path, run_python):
-    child = run_python(CHILD_CRASH, db_path)
+def test_reap_fails_a_run_whose_heartbeat_is_stale_and_whose_process_is_gone(store, db, run_python):
+    child = run_python(CHILD_CRASH, db)
     run_id = child.stdout.readline().strip()
     child.wait(timeout=30)
     assert child.returncode == 9

@@ -1,42 +1,35 @@
-"""The same Store on PostgreSQL, through SQLAlchemy unchanged (needs a scratch server database).
+"""The Store and the CLI on PostgreSQL, through SQLAlchemy unchanged (needs a scratch server database).
 
 Set PEECCTL_TEST_POSTGRES_URL=postgresql://user:pass@host/scratch_db (any SQLAlchemy URL and
-installed driver); every table in that database's public schema is dropped before and after.
+installed driver; ``.ci/run`` starts a server and sets it); every table in that database's
+public schema is dropped before and after. The store's other tests run on it too (their
+``[postgresql]`` variants, tests/store/conftest.py); these are the PostgreSQL-only ones.
 """
 
 from __future__ import annotations
 
-import os
-
 import pandas as pd
 import pytest
-import sqlalchemy as sa
 
 from peecctl.core.config import load_config
+from peecctl.core.serialization import unpack
 from peecctl.core.store import RunStatus, Store
+from tests.conftest import TINY_TRAINING
+from tests.store.conftest import NO_POSTGRES, POSTGRES_URL, reset_postgres
 
-URL = os.environ.get("PEECCTL_TEST_POSTGRES_URL")
+URL = POSTGRES_URL
 
-pytestmark = pytest.mark.skipif(
-    not URL, reason="no PostgreSQL server: set PEECCTL_TEST_POSTGRES_URL to a scratch database to run this"
-)
-
-
-def _drop_everything() -> None:
-    engine = sa.create_engine(URL)
-    meta = sa.MetaData()
-    meta.reflect(engine)
-    meta.drop_all(engine)
-    engine.dispose()
+pytestmark = pytest.mark.skipif(not URL, reason=NO_POSTGRES)
 
 
 @pytest.fixture
-def pg_store(tmp_path):
-    _drop_everything()
-    store = Store(URL, artifacts=tmp_path / "artifacts")
+def pg_store(tmp_path, monkeypatch):
+    monkeypatch.setenv("PEECCTL_ARTIFACTS", str(tmp_path / "artifacts"))
+    reset_postgres(URL)
+    store = Store(URL)
     yield store
     store.close()
-    _drop_everything()
+    reset_postgres(URL)
 
 
 def test_the_store_works_on_postgresql(pg_store):
@@ -61,3 +54,20 @@ def test_the_store_works_on_postgresql(pg_store):
     assert pg_store.load_checkpoint(run_id) == {"w": [1, 2, 3]}
     pg_store.delete_run(run_id, purge=True)
     assert pg_store.runs().empty
+
+
+def test_peecctl_train_and_eval_write_a_run_into_postgresql(pg_store, cli):
+    tiny = [a for setting in TINY_TRAINING for a in ("--set", setting)]
+    trained = cli.json("--db", URL, "train", "shadow", *tiny, "--episodes", 8, "--name", "pg-train")
+    run_id = trained["run"]
+    assert (trained["name"], trained["status"], trained["episodes"]) == ("pg-train", "FINISHED", 8)
+    run = pg_store.run(pg_store.resolve_run("pg-train"))
+    assert run["id"] == run_id and run["status"] == "FINISHED" and run["method"] == "shadow"
+    assert pg_store.metrics(run_id, key="validation/P_win")["episode"].tolist() == [0, 8]
+    assert unpack(pg_store.load_checkpoint(run_id))["episodes"] == 8  # the file, sha256-checked
+    assert pg_store.load_resume_state(run_id) is not None
+
+    evaluated = cli.json("--db", URL, "eval", "pg-train", "--episodes", 5)
+    assert evaluated["run"] == run_id and evaluated["episodes"] == 5
+    episodes = pg_store.episodes(run_id, eval_set=evaluated["eval_set"])
+    assert len(episodes) == 5 and set(episodes["outcome"]) <= {"capture", "shot", "timeout"}

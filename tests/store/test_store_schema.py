@@ -50,6 +50,7 @@ def test_the_migrations_build_exactly_the_schema_of_the_models(db_path):
     assert diff == []
 
 
+@pytest.mark.sqlite
 def test_sqlite_is_opened_with_wal_foreign_keys_and_a_busy_timeout(store):
     with store.engine.connect() as conn:
         assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
