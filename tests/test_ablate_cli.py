@@ -1,8 +1,8 @@
 """`peecctl ablate`: the configurations' switches, the CLI writing four FINISHED runs, and the
 ablation report (BIAC bar chart, outcome and communication tables, FDR-corrected tests)."""
 
-import importlib.util
 import json
+import sys
 
 import numpy as np
 import pandas as pd
@@ -193,8 +193,8 @@ def test_bad_options_exit_2_and_write_nothing(cli, tmp_path, extra, message):
     assert not db.exists()  # refused before the store is opened
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed here")
-def test_ray_executor_without_ray_names_the_extra(cli, tmp_path):
+def test_ray_executor_without_ray_names_the_extra(cli, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed (it is, in dev)
     result = cli("--db", tmp_path / "runs.db", "ablate", "lstm", "--executor", "ray", *TINY, "--episodes", 4)
     assert result.exit_code == 2 and "pip install 'peecctl[ray]'" in result.output
     assert not (tmp_path / "runs.db").exists()

@@ -2,6 +2,13 @@
 real SQLite store; failures, resume and Ctrl-C exercised through the driver."""
 
 import importlib.util
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import replace
 
 import pandas as pd
 import pytest
@@ -14,8 +21,10 @@ from peecctl.core.executors import (
     Job,
     LocalExecutor,
     SweepInterrupted,
+    job_state_dir,
     make_executor,
     parse_seeds,
+    read_job_state,
     run_job,
     run_sweep,
     running_text,
@@ -157,6 +166,68 @@ def test_resume_reruns_only_the_unfinished_jobs(tmp_path):
         run_sweep(store, "exp", changed, InlineExecutor(), resume=True, progress=False)
 
 
+def _validation_rows(rows) -> list[tuple]:
+    return sorted((r["key"], r["step"], r["episode"], r["value"]) for r in rows if r["key"].startswith("validation/"))
+
+
+def _kill_workers_once_saved(state: "os.PathLike", stopped: threading.Event) -> None:
+    """SIGKILL this process's worker processes as soon as the job's first resume state is on disk."""
+    deadline = time.monotonic() + 120
+    while not os.path.exists(state) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for child in multiprocessing.active_children():
+        os.kill(child.pid, signal.SIGKILL)
+    stopped.set()
+
+
+def test_a_job_whose_worker_is_sigkilled_resumes_from_its_last_validation_to_the_same_numbers(tmp_path):
+    (job,) = sweep_jobs({"plain": tiny("training.validate_every=4", episodes=12)}, eval_episodes=EVAL)
+    uninterrupted = run_job(job, 1)  # validations at 0, 4, 10, 12 episodes
+    assert uninterrupted.ok, uninterrupted.error
+    store = Store(str(tmp_path / "runs.db"))
+    folder = job_state_dir(store.artifacts_dir, "exp", job.name)
+    assert folder == tmp_path / "artifacts" / "sweeps" / "exp" / "plain-seed0"
+
+    killed = threading.Event()
+    killer = threading.Thread(target=_kill_workers_once_saved, args=(folder / "resume.pt", killed))
+    killer.start()
+    with LocalExecutor(workers=1) as pool:
+        (first,) = run_sweep(store, "exp", [job], pool, progress=False)
+    killer.join()
+    assert killed.is_set() and first["status"] == "FAILED" and "terminated abruptly" in first["error"]
+    state = read_job_state(folder, job)
+    assert state is not None and 4 <= state.episodes < 12
+    # the FAILED run holds what the dead worker had reached: its curve, checkpoints and resume state
+    dead = first["run"]
+    assert store.metrics(dead, key="validation/P_win")["episode"].max() == state.episodes
+    assert {"resume.pt", f"step-{state.episodes:08d}.pt"} <= {p.rsplit("/", 1)[1] for p in store.artifacts(dead)["path"]}
+
+    with LocalExecutor(workers=1) as pool:
+        (second,) = run_sweep(store, "exp", [job], pool, resume=True, progress=False)
+    assert second["status"] == "FINISHED" and second["resumed_from"] == state.episodes
+    run_id = second["run"]
+    assert store.run(run_id)["retry_of"] == dead
+    assert _validation_rows(store.metrics(run_id).to_dict("records")) == _validation_rows(uninterrupted.rows)
+    stored = store.episodes(run_id)
+    assert stored["outcome"].tolist() == uninterrupted.episodes["outcome"].tolist()
+    assert stored["pursuer_payoff"].tolist() == uninterrupted.episodes["pursuer_payoff"].tolist()
+    assert store.artifacts(run_id)["step"].tolist() == [4, 10, 12]  # every validation's policy checkpoint
+    assert not folder.exists()  # a FINISHED job's resume state is removed
+
+
+def test_a_resume_state_of_another_config_is_ignored_and_the_job_starts_over(tmp_path):
+    (job,) = sweep_jobs({"plain": tiny()}, eval_episodes=EVAL)
+    folder = tmp_path / "state"
+    saved = run_job(replace(job, state_dir=str(folder)), 1)
+    assert saved.ok and read_job_state(folder, job) is not None  # written at each validation
+    (longer,) = sweep_jobs({"plain": tiny(episodes=8)}, eval_episodes=EVAL)
+    assert read_job_state(folder, longer) is None
+    result = run_job(replace(longer, state_dir=str(folder), resume=True), 1)
+    assert result.ok and result.resumed_from is None  # trained from episode 0, not from the other's 4
+    assert [r["episode"] for r in result.rows if r["key"] == "validation/P_win"] == [0, 8]
+    assert read_job_state(folder, longer).episodes == 8
+
+
 def test_ctrl_c_leaves_the_unfinished_runs_killed(tmp_path):
     store = Store(str(tmp_path / "runs.db"))
     jobs = sweep_jobs({"plain": tiny()}, [0, 1], eval_episodes=EVAL)
@@ -199,7 +270,7 @@ def test_seeds_and_job_names():
     assert jobs[0].config == to_dict(tiny("training.seed=2"))
 
 
-def test_executor_options_are_checked():
+def test_executor_options_are_checked(monkeypatch):
     with pytest.raises(UsageError, match="--workers"):
         make_executor("local", workers=0)
     with pytest.raises(UsageError, match="--address"):
@@ -208,9 +279,9 @@ def test_executor_options_are_checked():
         make_executor("ray", workers=2)
     with pytest.raises(UsageError, match="local or ray"):
         make_executor("slurm")
-    if not HAS_RAY:
-        with pytest.raises(UsageError, match=r"pip install 'peecctl\[ray\]'"):
-            make_executor("ray")
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    with pytest.raises(UsageError, match=r"pip install 'peecctl\[ray\]'"):
+        make_executor("ray")
 
 
 @pytest.mark.skipif(not HAS_RAY, reason="ray is not installed (pip install 'peecctl[ray]')")

@@ -40,7 +40,7 @@ ExecutorKind = Annotated[str, typer.Option("--executor", help="local (processes 
 Address = Annotated[str | None, typer.Option("--address", help="--executor ray: the cluster's address (default: start a local Ray).")]
 Workers = Annotated[int | None, typer.Option("--workers", help="--executor local: processes (default: the machine's cores).")]
 Profile = Annotated[str | None, typer.Option("--profile", help="A shipped preset: quick.")]
-Resume = Annotated[bool, typer.Option("--resume", help="Rerun only the jobs of the experiment whose run is not FINISHED.")]
+Resume = Annotated[bool, typer.Option("--resume", help="Rerun only the jobs of the experiment whose run is not FINISHED, each from its last validation.")]
 Device = Annotated[str, typer.Option("--device", help="cpu, cuda or auto (every worker).")]
 Db = Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")]
 
@@ -132,7 +132,8 @@ def _print(summaries: list[dict], experiment: str, as_json: bool) -> None:
     if as_json:
         print_json({"experiment": experiment, "jobs": summaries})
         return
-    columns = ["job", "run", "status", "seconds", "P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "BIAC", "error"]
+    columns = ["job", "run", "status", "resumed_from", "seconds", "P_win", "P_shot", "P_timeout", "C_ratio", "C_gap",
+               "BIAC", "error"]
     rows = [{**s, "status": s["status"] + (" (kept)" if s.get("skipped") else "")} for s in summaries]
     render(rows, as_json=False, title=f"experiment {experiment}",
            columns=[c for c in columns if any(r.get(c) is not None for r in rows)])

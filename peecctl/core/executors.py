@@ -5,7 +5,7 @@ A :class:`Job` is one configuration to co-train and evaluate: a name unique in i
 and seed. :func:`run_job` only computes: it co-trains with ``CoTraining(config).run(MemorySink())``,
 evaluates the final policies on the held-out set (:func:`peecctl.core.evaluation.evaluate`)
 and returns a :class:`JobResult` (curve rows, checkpoints, episode records, wall seconds, or
-the error). It never touches a store, so it runs wherever Python and peecctl do: in a
+the error). It never touches a store (only its job's state folder, below), so it runs wherever Python and peecctl do: in a
 process of this machine (:class:`LocalExecutor`) or as a task on a Ray cluster
 (:class:`RayExecutor`), and the store may be a PostgreSQL URL no worker can see.
 
@@ -22,6 +22,20 @@ needs), and ``resume.pt`` (the whole training state, replays included: up to hun
 only when the job failed, so that ``peecctl train --resume RUN`` can continue a FAILED run
 from its last validation. A FINISHED run cannot be resumed, so its resume state is dropped.
 
+Resuming a job where it stopped: at each validation a sweep job writes its resume state to
+its own folder beside the artifacts, ``<artifacts>/sweeps/<experiment>/<job>/``
+(:func:`job_state_dir`): ``step-N.pt`` (the policy checkpoint, once) and ``resume.pt`` (the
+training state, the curve rows and the names of the policy checkpoints so far, replaced
+atomically). The worker writes it, not the driver, so it survives the worker being killed
+(SIGKILL, out of memory) or the driver being stopped. A job rerun by ``resume=True`` loads it
+and continues from that validation, to the same numbers as an uninterrupted job (at the same
+torch thread count); a job whose run died without a result gets its curve and checkpoints up
+to the last validation from it, so its FAILED run holds them. The folder is removed when the
+job finishes. A state written for another config (or job) is ignored: that job starts over.
+On a Ray cluster the nodes write the folder at the driver's path, so resuming a job on
+another node needs that path on a shared filesystem; a node that cannot write it trains on
+without (the driver prints why).
+
 Threads: each worker sets ``torch.set_num_threads(threads)``; a local executor gives each of
 its ``workers`` processes ``max(1, cores // workers)`` threads, a Ray task ``cpus_per_job``.
 A config's explicit ``training.torch_threads`` (> 0) wins over both.
@@ -33,14 +47,17 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import queue as queue_module
+import shutil
 import signal
 import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import pandas as pd
 
@@ -52,6 +69,9 @@ HEARTBEAT_S = 30.0
 #: How often the driver wakes up to refresh the display and the heartbeats.
 POLL_S = 1.0
 RESUME_CHECKPOINT = "resume.pt"
+#: The folder, under the store's artifacts folder, of the sweep jobs' resume states.
+SWEEP_STATE_DIR = "sweeps"
+JOB_STATE_VERSION = 1
 _ERROR_CHARS = 8000
 
 
@@ -68,6 +88,10 @@ class Job:
         eval_episodes: held-out episodes of the evaluation (SPEC: 500).
         eval_seed: the evaluation seed; None: the config's ``evaluation.seed``.
         device: torch device of the worker (``cpu`` or ``cuda``).
+        state_dir: the folder of the job's resume state (:func:`job_state_dir`; the driver sets
+            it); None: kept in memory only.
+        resume: continue from the resume state in ``state_dir`` if there is one for this job's
+            config; otherwise (and when False) the folder is emptied and training starts at 0.
     """
 
     name: str
@@ -75,6 +99,8 @@ class Job:
     eval_episodes: int = 500
     eval_seed: int | None = None
     device: str = "cpu"
+    state_dir: str | None = None
+    resume: bool = False
 
     @property
     def method(self) -> str:
@@ -103,6 +129,8 @@ class JobResult:
         train_seconds: of which training.
         episodes_trained: training episodes done.
         error: ``"Type: message"`` and the traceback when the job raised, else None.
+        resumed_from: the training episodes of the resume state the job continued from, or None.
+        note: a line for the driver to show (the resume state could not be written), or None.
     """
 
     name: str
@@ -114,6 +142,8 @@ class JobResult:
     train_seconds: float = 0.0
     episodes_trained: int = 0
     error: str | None = None
+    resumed_from: int | None = None
+    note: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -137,42 +167,127 @@ def _init_worker(progress) -> None:
     _PROGRESS = progress
 
 
-def _reporting_sink(name: str):
-    """A ``MemorySink`` that also puts (name, episodes trained) on the worker's progress queue
-    whenever training logs rows (every validation and training summary), if there is a queue."""
+def job_state_dir(artifacts_dir: str | os.PathLike, experiment: str, job_name: str) -> Path:
+    """``<artifacts>/sweeps/<experiment>/<job>``: where a sweep job keeps its resume state (each
+    name percent-encoded into one folder name)."""
+    def folder(name: str) -> str:
+        text = quote(name, safe="")
+        return text.replace(".", "%2E") if set(text) <= {"."} else text
+
+    return Path(artifacts_dir) / SWEEP_STATE_DIR / folder(experiment) / folder(job_name)
+
+
+@dataclass
+class JobState:
+    """A sweep job at its last validation, as its state folder holds it (packed, see serialization)."""
+
+    episodes: int
+    training: Any                # pack(CoTraining.state_dict())
+    rows: list[dict]             # the curve rows logged so far
+    checkpoints: dict[str, Any]  # "step-N" -> pack(policy state), every validation so far
+
+
+def read_job_state(folder: str | os.PathLike | None, job: Job) -> JobState | None:
+    """The resume state in ``folder`` if it is ``job``'s (same name and config), else None."""
+    import torch
+
+    from peecctl.core.serialization import unpack
+
+    path = Path(folder) / RESUME_CHECKPOINT if folder else None
+    if path is None or not path.is_file():
+        return None
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        if (saved.get("version"), saved.get("job"), saved.get("config_hash")) != (
+                JOB_STATE_VERSION, job.name, config_hash(job.peec_config())):
+            return None
+        checkpoints = {name: torch.load(path.parent / f"{name}.pt", map_location="cpu", weights_only=True)
+                       for name in saved["checkpoints"]}
+    except Exception:  # unreadable or incomplete: the job starts over, as without a state
+        return None
+    return JobState(int(saved["episodes"]), saved["training"], unpack(saved["rows"]), checkpoints)
+
+
+def _job_sink(job: Job, folder: Path | None):
+    """A ``MemorySink`` for ``job`` that also puts (name, episodes trained) on the worker's
+    progress queue whenever training logs rows, if there is a queue, and with a ``folder``
+    writes every policy checkpoint there and the resume state as the job's state (see the
+    module docstring) instead of keeping it in memory."""
+    from peecctl.core.serialization import pack
+    from peecctl.core.store.checkpoints import write_atomic
     from peecctl.core.training import MemorySink
 
-    class ReportingSink(MemorySink):
+    digest = config_hash(job.peec_config())
+
+    class JobSink(MemorySink):
         def log_metrics(self, rows) -> int:
             rows = list(rows)
             episodes = [int(r["episode"]) for r in rows if r.get("episode") is not None]
             if episodes and _PROGRESS is not None:
                 try:
-                    _PROGRESS.put_nowait((name, max(episodes)))
+                    _PROGRESS.put_nowait((job.name, max(episodes)))
                 except Exception:  # progress is a courtesy: never fail a job for it
                     pass
             return super().log_metrics(rows)
 
-    return ReportingSink()
+        def save_checkpoint(self, obj, *, step=None, name=None, keep_last=None):
+            if folder is None:
+                return super().save_checkpoint(obj, step=step, name=name, keep_last=keep_last)
+            if name == RESUME_CHECKPOINT:  # after this validation's rows and policy checkpoint
+                steps = [k for k in self.checkpoints if k != RESUME_CHECKPOINT]
+                write_atomic({"version": JOB_STATE_VERSION, "job": job.name, "config_hash": digest,
+                              "episodes": int(obj["episodes"]), "training": obj, "rows": pack(self.rows),
+                              "checkpoints": steps}, folder / RESUME_CHECKPOINT)
+                return None
+            super().save_checkpoint(obj, step=step, name=name, keep_last=keep_last)
+            write_atomic(obj, folder / f"{name or f'step-{step}'}.pt")
+            return None
+
+    return JobSink()
+
+
+def _prepare_state_dir(job: Job) -> tuple[Path | None, JobState | None, str | None]:
+    """The job's state folder (None where it cannot be written), the state to resume from, and
+    why the folder cannot be used (or None)."""
+    if job.state_dir is None:
+        return None, None, None
+    folder = Path(job.state_dir)
+    state = read_job_state(folder, job) if job.resume else None
+    try:
+        if state is None and folder.exists():
+            shutil.rmtree(folder)  # another job's or an older config's: start over
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return None, None, (f"{job.name}: cannot write its resume state at {folder} ({exc.strerror or exc}); "
+                            "if it is killed, --resume trains it from episode 0")
+    return folder, state, None
 
 
 def run_job(job: Job, torch_threads: int = 1) -> JobResult:
-    """Co-train ``job``'s config, evaluate its final policies on the held-out set; never raises
-    (an exception becomes ``JobResult.error``, with what was computed before it). In a local
-    worker it also reports the episodes trained so far to the driver (see :class:`LocalExecutor`)."""
+    """Co-train ``job``'s config (or continue it from its resume state, ``job.resume``), evaluate
+    its final policies on the held-out set; never raises (an exception becomes
+    ``JobResult.error``, with what was computed before it). In a local worker it also reports
+    the episodes trained so far to the driver (see :class:`LocalExecutor`)."""
     import torch
 
     from peecctl.core.evaluation import evaluate
+    from peecctl.core.serialization import unpack
     from peecctl.core.training import CoTraining
 
     tic = time.perf_counter()
-    sink = _reporting_sink(job.name)
     result = JobResult(name=job.name)
+    sink = None
     trainer = None
     try:
         config = job.peec_config()
         torch.set_num_threads(max(1, config.training.torch_threads or int(torch_threads)))
+        folder, state, result.note = _prepare_state_dir(job)
+        sink = _job_sink(job, folder)
         trainer = CoTraining(config, job.device)
+        if state is not None:
+            trainer.load_state_dict(unpack(state.training))
+            sink.rows, sink.checkpoints = list(state.rows), dict(state.checkpoints)
+            result.resumed_from = state.episodes
         trainer.run(sink)
         result.train_seconds = time.perf_counter() - tic
         result.eval_set, result.episodes = evaluate(
@@ -180,11 +295,27 @@ def run_job(job: Job, torch_threads: int = 1) -> JobResult:
             device=job.device)
     except Exception as exc:  # the driver records it; KeyboardInterrupt is not caught
         result.error = _describe(exc)
-    result.rows = sink.rows
-    result.checkpoints = {k: v for k, v in sink.checkpoints.items()
-                          if k != RESUME_CHECKPOINT or result.error is not None}
+    if sink is not None:
+        result.rows = sink.rows
+        result.checkpoints = {k: v for k, v in sink.checkpoints.items()
+                              if k != RESUME_CHECKPOINT or result.error is not None}
     result.episodes_trained = trainer.episodes_done if trainer is not None else 0
     result.seconds = time.perf_counter() - tic
+    return result
+
+
+def recover_from_state(job: Job, result: JobResult) -> JobResult:
+    """A failed job's result completed from its state folder: the curve and policy checkpoints
+    up to the last validation when the worker died without sending them, and ``resume.pt``
+    (so that ``peecctl train --resume RUN`` can continue the FAILED run)."""
+    state = read_job_state(job.state_dir, job)
+    if state is None:
+        return result
+    if not result.rows:
+        result.rows = list(state.rows)
+        result.checkpoints = {**state.checkpoints, **result.checkpoints}
+        result.episodes_trained = max(result.episodes_trained, state.episodes)
+    result.checkpoints.setdefault(RESUME_CHECKPOINT, state.training)
     return result
 
 
@@ -477,9 +608,11 @@ def write_result(store, run_id: str, result: JobResult) -> str:
 def _summary(job: Job, run_id: str | None, status: str, result: JobResult | None = None,
              skipped: bool = False, error: str | None = None) -> dict:
     out = {"job": job.name, "run": run_id, "method": job.method, "seed": job.seed, "status": status,
-           "skipped": skipped, "seconds": None, "episodes": None, "eval_set": None, "error": None}
+           "skipped": skipped, "seconds": None, "episodes": None, "resumed_from": None, "eval_set": None,
+           "error": None}
     if result is not None:
-        out.update(seconds=round(result.seconds, 2), episodes=result.episodes_trained, eval_set=result.eval_set)
+        out.update(seconds=round(result.seconds, 2), episodes=result.episodes_trained, eval_set=result.eval_set,
+                   resumed_from=result.resumed_from)
         error = error or result.error
         if result.episodes is not None and len(result.episodes):
             from peecctl.core.metrics import compute_metrics
@@ -606,8 +739,12 @@ def run_sweep(store, experiment: str, jobs: Sequence[Job], executor: Executor, *
 
     def finish(job: Job, run_id: str, result: JobResult) -> str:
         try:
+            if not result.ok:
+                result = recover_from_state(job, result)
             status = write_result(store, run_id, result)
             error = None
+            if status == "FINISHED" and job.state_dir is not None:
+                shutil.rmtree(job.state_dir, ignore_errors=True)  # a FINISHED run is not resumed
         except Exception as exc:  # the store refused the result: the run fails, the sweep goes on
             error = f"writing the result failed: {_describe(exc)}"
             store.end_run(run_id, RunStatus.FAILED, error=error)
@@ -624,6 +761,8 @@ def run_sweep(store, experiment: str, jobs: Sequence[Job], executor: Executor, *
                 while queue and len(in_flight) < executor.slots:
                     job = queue.pop(0)
                     old = replaces.get(job.name)
+                    job = replace(job, state_dir=str(job_state_dir(store.artifacts_dir, experiment, job.name)),
+                                  resume=old is not None)
                     if old is not None:
                         store.delete_run(old)  # soft: its rows stay, hidden; the rerun names it retry_of
                     run_id = store.create_run(job.method, config=job.peec_config(), experiment=experiment,
@@ -643,8 +782,11 @@ def run_sweep(store, experiment: str, jobs: Sequence[Job], executor: Executor, *
                     failed += status != "FINISHED"
                     mark = "[green]finished[/]" if status == "FINISHED" else "[red]FAILED[/]"
                     first = summaries[job.name]["error"]
+                    since = f" (resumed from episode {result.resumed_from})" if result.resumed_from else ""
                     display.update(done, len(in_flight), failed,
-                                   f"{job.name}: {mark} in {result.seconds:.1f} s" + (f" ({first})" if first else ""))
+                                   f"{job.name}: {mark} in {result.seconds:.1f} s{since}" + (f" ({first})" if first else ""))
+                    if result.note:
+                        display.update(done, len(in_flight), failed, f"[yellow]{result.note}[/]")
                 if in_flight and time.monotonic() - last_beat > HEARTBEAT_S:
                     for _, run_id in in_flight.values():
                         store.heartbeat(run_id)
@@ -672,7 +814,8 @@ def summaries_failed(summaries: Iterable[Mapping]) -> int:
 
 
 __all__ = [
-    "Executor", "Job", "JobResult", "LocalExecutor", "RayExecutor", "SweepInterrupted", "check_executor", "make_executor", "parse_seeds", "plan_sweep",
-    "run_job", "run_sweep", "sweep_jobs", "write_result",
+    "Executor", "Job", "JobResult", "JobState", "LocalExecutor", "RayExecutor", "SweepInterrupted", "check_executor",
+    "job_state_dir", "make_executor", "parse_seeds", "plan_sweep", "read_job_state", "recover_from_state", "run_job",
+    "run_sweep", "sweep_jobs", "write_result",
 ]
 
