@@ -126,8 +126,7 @@ def test_worker_results_equal_an_in_process_run_and_two_workers_give_the_same(sw
     assert stored["length"].tolist() == direct.episodes["length"].tolist()
 
     other = Store(str(tmp_path / "two.db"))
-    with LocalExecutor(workers=2) as pool:
-        assert pool.threads == max(1, (__import__("os").cpu_count() or 1) // 2)
+    with LocalExecutor(workers=2) as pool:  # its default threads: tests/test_threads.py
         summaries = run_sweep(other, "tiny", jobs[:2], pool, progress=False)
     assert [s["status"] for s in summaries] == ["FINISHED", "FINISHED"]
     for job, summary in zip(jobs[:2], summaries[:2], strict=True):

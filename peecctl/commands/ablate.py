@@ -113,6 +113,8 @@ def _ablate(ctx: typer.Context, kind: str, *, method, episodes, eval_episodes, e
     store = open_store(ctx, db)
     plan_sweep(store, experiment, jobs, resume)  # refuse a clash before any worker starts
     with make_executor(executor, workers=workers, address=address) as pool:
+        if pool.notice and not any(job.peec_config().training.torch_threads for job in jobs):
+            typer.echo(pool.notice, err=True)
         try:
             summaries = run_sweep(store, experiment, jobs, pool, resume=resume, progress=True)
         except SweepInterrupted as stop:

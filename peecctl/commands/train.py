@@ -7,7 +7,6 @@ paper's Table 1, one run each into one experiment, one after the other in this p
 
 from __future__ import annotations
 
-import os
 import time
 from importlib import resources
 from pathlib import Path
@@ -64,10 +63,23 @@ def training_config(profile: str | None, config_file: Path | None, overrides: li
     return from_dict({"method": method}, cfg) if method else cfg
 
 
-def set_threads(cfg: PEECConfig) -> None:
+_NOTICES_SHOWN: set[str] = set()
+
+
+def set_threads(cfg: PEECConfig) -> int:
+    """Torch's threads for this process: ``training.torch_threads``, or (0) this job's share of
+    the cores beside the other peecctl jobs of the host (``core.threads``), saying so on stderr
+    (once) when that is fewer than all cores."""
     import torch
 
-    torch.set_num_threads(cfg.training.torch_threads or os.cpu_count() or 1)
+    from peecctl.core.threads import torch_threads
+
+    threads, notice = torch_threads(cfg.training.torch_threads)
+    if notice is not None and notice not in _NOTICES_SHOWN:
+        _NOTICES_SHOWN.add(notice)
+        typer.echo(notice, err=True)
+    torch.set_num_threads(threads)
+    return threads
 
 
 def train(

@@ -249,7 +249,7 @@ class TrainingConfig:
     validation_episodes: int = _field(50, "episodes of one validation (fixed seeds, deterministic policies)", ge=1)
     parallel_episodes: int = _field(256, "training episodes played at once (lanes of the batched game); the TD3 and PPO schedules in docs/learners.md assume 256", ge=1)
     max_loss: float = _field(1e6, "a loss above this (or NaN) stops the run as FAILED, naming the network", gt=0)
-    torch_threads: int = _field(0, "torch CPU threads (0: one per core)", ge=0)
+    torch_threads: int = _field(0, "torch CPU threads (0: this job's share of the cores beside the other peecctl jobs of the host, all of them when alone; docs/performance.md)", ge=0)
 
 
 @dataclass

@@ -37,8 +37,9 @@ another node needs that path on a shared filesystem; a node that cannot write it
 without (the driver prints why).
 
 Threads: each worker sets ``torch.set_num_threads(threads)``; a local executor gives each of
-its ``workers`` processes ``max(1, cores // workers)`` threads, a Ray task ``cpus_per_job``.
-A config's explicit ``training.torch_threads`` (> 0) wins over both.
+its ``workers`` processes ``max(1, cores // workers)`` threads when no other peecctl job runs
+on the host, their share of the cores beside those jobs otherwise (:mod:`peecctl.core.threads`),
+a Ray task ``cpus_per_job``. A config's explicit ``training.torch_threads`` (> 0) wins over both.
 """
 
 from __future__ import annotations
@@ -360,6 +361,7 @@ class Executor:
 
     slots: int = 1
     name: str = "executor"
+    notice: str | None = None  # a line to show at the start (the torch threads each job gets)
 
     def __enter__(self) -> Executor:
         return self
@@ -393,20 +395,28 @@ def _ignore_sigint() -> None:
 class LocalExecutor(Executor):
     """``workers`` processes of this machine (``ProcessPoolExecutor``, "spawn" start method).
 
-    Each worker runs torch on ``threads`` threads, default ``max(1, cores // workers)``, so the
-    workers together use the machine's cores without fighting over them. The workers report
-    the episodes each job has trained through a queue (:meth:`progress`), for the display.
+    Each worker runs torch on ``threads`` threads, default its share of the cores beside the
+    other peecctl jobs of the host (:func:`peecctl.core.threads.torch_threads`: ``max(1, cores //
+    workers)`` when alone), so the workers together use the machine's cores without fighting
+    over them; :attr:`notice` says when the share is smaller because other jobs run. The
+    workers report the episodes each job has trained through a queue (:meth:`progress`), for
+    the display.
     """
 
     name = "local"
 
     def __init__(self, workers: int | None = None, threads: int | None = None):
+        from peecctl.core.threads import torch_threads
+
         cores = os.cpu_count() or 1
         workers = cores if workers is None else int(workers)
         if workers < 1:
             raise UsageError("--workers must be at least 1")
         self.slots = self.workers = workers
-        self.threads = max(1, cores // workers) if threads is None else int(threads)
+        if threads is None:
+            self.threads, self.notice = torch_threads(jobs=workers)
+        else:
+            self.threads = int(threads)
         self._pool: cf.ProcessPoolExecutor | None = None
         self._progress = None  # the workers' progress queue, made with the pool
 
