@@ -2,7 +2,10 @@
 
 Each view lets one player act while the other is driven by a policy given at construction.
 All views run on :class:`~peecctl.core.game.PEECGame` (B = 1 for the single-episode envs,
-B = num_envs for the vector envs), so there is one game core and no copied constants.
+B = num_envs for the vector envs), so there is one game core and no copied constants. The
+single-episode envs step a :class:`SingleEpisode` (the game and its Mediator, reset and step
+with both players' actions, the info dicts), which the PettingZoo view
+(:mod:`peecctl.core.pettingzoo_env`, both players acting) steps too.
 
 | id | action | the other player |
 |---|---|---|
