@@ -2,6 +2,13 @@
 real SQLite store; failures, resume and Ctrl-C exercised through the driver."""
 
 import importlib.util
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import replace
 
 import pandas as pd
 import pytest
@@ -14,8 +21,10 @@ from peecctl.core.executors import (
     Job,
     LocalExecutor,
     SweepInterrupted,
+    job_state_dir,
     make_executor,
     parse_seeds,
+    read_job_state,
     run_job,
     run_sweep,
     running_text,
@@ -117,8 +126,7 @@ def test_worker_results_equal_an_in_process_run_and_two_workers_give_the_same(sw
     assert stored["length"].tolist() == direct.episodes["length"].tolist()
 
     other = Store(str(tmp_path / "two.db"))
-    with LocalExecutor(workers=2) as pool:
-        assert pool.threads == max(1, (__import__("os").cpu_count() or 1) // 2)
+    with LocalExecutor(workers=2) as pool:  # its default threads: tests/test_threads.py
         summaries = run_sweep(other, "tiny", jobs[:2], pool, progress=False)
     assert [s["status"] for s in summaries] == ["FINISHED", "FINISHED"]
     for job, summary in zip(jobs[:2], summaries[:2], strict=True):
@@ -155,6 +163,68 @@ def test_resume_reruns_only_the_unfinished_jobs(tmp_path):
     changed = sweep_jobs({"plain": tiny(episodes=8)}, [0], eval_episodes=EVAL)
     with pytest.raises(UsageError, match="another config"):
         run_sweep(store, "exp", changed, InlineExecutor(), resume=True, progress=False)
+
+
+def _validation_rows(rows) -> list[tuple]:
+    return sorted((r["key"], r["step"], r["episode"], r["value"]) for r in rows if r["key"].startswith("validation/"))
+
+
+def _kill_workers_once_saved(state: "os.PathLike", stopped: threading.Event) -> None:
+    """SIGKILL this process's worker processes as soon as the job's first resume state is on disk."""
+    deadline = time.monotonic() + 120
+    while not os.path.exists(state) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for child in multiprocessing.active_children():
+        os.kill(child.pid, signal.SIGKILL)
+    stopped.set()
+
+
+def test_a_job_whose_worker_is_sigkilled_resumes_from_its_last_validation_to_the_same_numbers(tmp_path):
+    (job,) = sweep_jobs({"plain": tiny("training.validate_every=4", episodes=12)}, eval_episodes=EVAL)
+    uninterrupted = run_job(job, 1)  # validations at 0, 4, 10, 12 episodes
+    assert uninterrupted.ok, uninterrupted.error
+    store = Store(str(tmp_path / "runs.db"))
+    folder = job_state_dir(store.artifacts_dir, "exp", job.name)
+    assert folder == tmp_path / "artifacts" / "sweeps" / "exp" / "plain-seed0"
+
+    killed = threading.Event()
+    killer = threading.Thread(target=_kill_workers_once_saved, args=(folder / "resume.pt", killed))
+    killer.start()
+    with LocalExecutor(workers=1) as pool:
+        (first,) = run_sweep(store, "exp", [job], pool, progress=False)
+    killer.join()
+    assert killed.is_set() and first["status"] == "FAILED" and "terminated abruptly" in first["error"]
+    state = read_job_state(folder, job)
+    assert state is not None and 4 <= state.episodes < 12
+    # the FAILED run holds what the dead worker had reached: its curve, checkpoints and resume state
+    dead = first["run"]
+    assert store.metrics(dead, key="validation/P_win")["episode"].max() == state.episodes
+    assert {"resume.pt", f"step-{state.episodes:08d}.pt"} <= {p.rsplit("/", 1)[1] for p in store.artifacts(dead)["path"]}
+
+    with LocalExecutor(workers=1) as pool:
+        (second,) = run_sweep(store, "exp", [job], pool, resume=True, progress=False)
+    assert second["status"] == "FINISHED" and second["resumed_from"] == state.episodes
+    run_id = second["run"]
+    assert store.run(run_id)["retry_of"] == dead
+    assert _validation_rows(store.metrics(run_id).to_dict("records")) == _validation_rows(uninterrupted.rows)
+    stored = store.episodes(run_id)
+    assert stored["outcome"].tolist() == uninterrupted.episodes["outcome"].tolist()
+    assert stored["pursuer_payoff"].tolist() == uninterrupted.episodes["pursuer_payoff"].tolist()
+    assert store.artifacts(run_id)["step"].tolist() == [4, 10, 12]  # every validation's policy checkpoint
+    assert not folder.exists()  # a FINISHED job's resume state is removed
+
+
+def test_a_resume_state_of_another_config_is_ignored_and_the_job_starts_over(tmp_path):
+    (job,) = sweep_jobs({"plain": tiny()}, eval_episodes=EVAL)
+    folder = tmp_path / "state"
+    saved = run_job(replace(job, state_dir=str(folder)), 1)
+    assert saved.ok and read_job_state(folder, job) is not None  # written at each validation
+    (longer,) = sweep_jobs({"plain": tiny(episodes=8)}, eval_episodes=EVAL)
+    assert read_job_state(folder, longer) is None
+    result = run_job(replace(longer, state_dir=str(folder), resume=True), 1)
+    assert result.ok and result.resumed_from is None  # trained from episode 0, not from the other's 4
+    assert [r["episode"] for r in result.rows if r["key"] == "validation/P_win"] == [0, 8]
+    assert read_job_state(folder, longer).episodes == 8
 
 
 def test_ctrl_c_leaves_the_unfinished_runs_killed(tmp_path):
@@ -199,7 +269,7 @@ def test_seeds_and_job_names():
     assert jobs[0].config == to_dict(tiny("training.seed=2"))
 
 
-def test_executor_options_are_checked():
+def test_executor_options_are_checked(monkeypatch):
     with pytest.raises(UsageError, match="--workers"):
         make_executor("local", workers=0)
     with pytest.raises(UsageError, match="--address"):
@@ -208,9 +278,9 @@ def test_executor_options_are_checked():
         make_executor("ray", workers=2)
     with pytest.raises(UsageError, match="local or ray"):
         make_executor("slurm")
-    if not HAS_RAY:
-        with pytest.raises(UsageError, match=r"pip install 'peecctl\[ray\]'"):
-            make_executor("ray")
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    with pytest.raises(UsageError, match=r"pip install 'peecctl\[ray\]'"):
+        make_executor("ray")
 
 
 @pytest.mark.skipif(not HAS_RAY, reason="ray is not installed (pip install 'peecctl[ray]')")
@@ -219,11 +289,13 @@ def test_ray_executor_runs_the_same_sweep_with_the_same_rows(swept, tmp_path):
 
     store, jobs, _ = swept
     other = Store(str(tmp_path / "ray.db"))
-    with RayExecutor() as pool:
-        summaries = run_sweep(other, "tiny", jobs, pool, progress=False)
-    assert [s["status"] for s in summaries] == ["FINISHED", "FINISHED", "FAILED"]
-    for job, summary in zip(jobs[:2], summaries[:2], strict=True):
-        old = store.runs(experiment="tiny").set_index("name").loc[job.name, "id"]
-        assert (store.metrics(old, key="validation/P_win")["value"].tolist()
-                == other.metrics(summary["run"], key="validation/P_win")["value"].tolist())
-        assert store.episodes(old)["outcome"].tolist() == other.episodes(summary["run"])["outcome"].tolist()
+    with RayExecutor() as pool:  # one good job and the failing one: as many as 2 cores run at once
+        summaries = run_sweep(other, "tiny", jobs[1:], pool, progress=False)
+    assert [s["status"] for s in summaries] == ["FINISHED", "FAILED"]
+    assert summaries[1]["error"].startswith("TrainingDiverged")
+    old = store.runs(experiment="tiny").set_index("name").loc[jobs[1].name, "id"]
+    new = summaries[0]["run"]
+    assert (store.metrics(old, key="validation/P_win")["value"].tolist()
+            == other.metrics(new, key="validation/P_win")["value"].tolist())
+    assert store.episodes(old)["outcome"].tolist() == other.episodes(new)["outcome"].tolist()
+    assert store.episodes(old)["pursuer_payoff"].tolist() == other.episodes(new)["pursuer_payoff"].tolist()
