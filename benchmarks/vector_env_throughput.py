@@ -133,17 +133,23 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--profile", choices=("pursuer", "evader"), help="print a cProfile of this view instead")
     parser.add_argument("--batch", type=int, default=4096, help="B for --profile")
+    parser.add_argument("--forms", default="game,pursuer,evader,mediator",
+                        help="which rows, comma-separated: game, pursuer, evader, mediator")
     args = parser.parse_args()
     if args.profile:
         profile(args.profile, args.batch, max(args.seconds, 3.0))
         return
+    forms = set(args.forms.split(","))
     rows = []
     for batch in VIEW_BATCHES:
-        for form, measure, extra in (("PEECGame.step", game_rate, ()), ("pursuer view", view_rate, ("pursuer",)),
-                                     ("evader view", view_rate, ("evader",))):
+        for key, form, measure, extra in (("game", "PEECGame.step", game_rate, ()),
+                                          ("pursuer", "pursuer view", view_rate, ("pursuer",)),
+                                          ("evader", "evader view", view_rate, ("evader",))):
+            if key not in forms:
+                continue
             median, values = median_of(args.repeats, measure, *extra, batch, args.seconds)
             rows.append({"form": form, "batch": batch, "unit": "game steps/s", "median": median, "values": values})
-    for batch in MEDIATOR_BATCHES:
+    for batch in MEDIATOR_BATCHES if "mediator" in forms else ():
         median, values = median_of(args.repeats, mediator_us, batch, args.seconds)
         rows.append({"form": "Mediator update + observations", "batch": batch, "unit": "us/step",
                      "median": median, "values": values})

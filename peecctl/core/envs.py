@@ -41,11 +41,14 @@ from gymnasium.vector.utils import batch_space
 from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
 from peecctl.core.config import PEECConfig
 from peecctl.core.features import feature_bounds
-from peecctl.core.game import OUTCOME_NAMES, PEECGame, StepInfo
+from peecctl.core.game import OUTCOME_NAMES, PEECGame, Starts, StepInfo
 from peecctl.core.mediator import OBSERVATION_DIM, Mediator, observation_bounds
 
 PURSUER_ID = "peecctl/PEEC-Pursuer-v0"
 EVADER_ID = "peecctl/PEEC-Evader-v0"
+#: The vector views draw episode seeds from ``np_random`` this many at a time (at least), and
+#: their starts with them; the seeds are the same, in the same order, as drawn one reset at a time.
+SEED_BLOCK = 256
 
 _PIN_KEYS = {"pursuer": "pursuer_state", "evader": "evader_state",
              "speed_ratio": "speed_ratio", "shooting_radius": "shooting_radius"}
@@ -235,21 +238,40 @@ class _PEECVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._needs_reset = np.zeros(num_envs, dtype=bool)
         self._obs = None
+        self._upcoming: Starts | None = None  # the next episodes' starts, their seeds drawn from _upcoming_rng
+        self._upcoming_rng = None
 
     def _own(self, obs):
         return obs[0] if self.player == "pursuer" else obs[1]
 
-    def _new_seeds(self, count: int) -> np.ndarray:
-        return self.np_random.integers(0, 2**62, size=count, dtype=np.int64)
+    def _observations(self):
+        """Both internal states; the other player's column-major when its policy reads them so."""
+        other = "evader" if self.player == "pursuer" else "pursuer"
+        column_major = (other,) if getattr(self._other_policy, "column_major", False) else ()
+        return self.mediator.observations(column_major=column_major)
+
+    def _next_starts(self, count: int) -> Starts:
+        """The starts of the next ``count`` episodes: episode seeds from ``np_random``, drawn
+        ahead in blocks of SEED_BLOCK with their starts (a new ``np_random`` starts over)."""
+        rng = self.np_random
+        upcoming = self._upcoming if self._upcoming_rng is rng else None
+        if upcoming is None or len(upcoming) < count:
+            left = np.empty(0, dtype=np.int64) if upcoming is None else upcoming.seeds
+            seeds = rng.integers(0, 2**62, size=max(count, SEED_BLOCK), dtype=np.int64)
+            upcoming = self.game.draw_starts(np.concatenate([left, seeds]))
+        self._upcoming, self._upcoming_rng = upcoming.take(slice(count, None)), rng
+        return upcoming.take(slice(0, count))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
-        self.game.reset(self._new_seeds(self.num_envs), **_pins(options))
+        pins = _pins(options)
+        starts = self._next_starts(self.num_envs)
+        self.game.start(self.game.draw_starts(starts.seeds, **pins) if pins else starts)
         self.mediator.reset()
         self._needs_reset[:] = False
-        self._obs = self.mediator.observations()
-        return self._own(self._obs).copy(), {}
+        self._obs = self._observations()
+        return self._own(self._obs), {}
 
     def _play(self, steer_p, steer_e, query):
         if self._obs is None:
@@ -258,10 +280,10 @@ class _PEECVectorEnv(VectorEnv):
         info = self.game.step(steer_p, steer_e, query)  # episodes that ended last step are frozen
         self.mediator.update(info)
         if len(restart):
-            self.game.reset(self._new_seeds(len(restart)), restart)
+            self.game.start(self._next_starts(len(restart)), restart)
             self.mediator.reset(restart)
         self._needs_reset = info.terminated | info.truncated
-        self._obs = self.mediator.observations()
+        self._obs = self._observations()
         reward = info.reward_pursuer if self.player == "pursuer" else info.reward_evader
         infos = {
             "outcome": info.outcome.copy(),
@@ -272,7 +294,8 @@ class _PEECVectorEnv(VectorEnv):
             "hit_boundary_pursuer": info.hit_boundary_pursuer,
             "hit_boundary_evader": info.hit_boundary_evader,
         }
-        return (self._own(self._obs).copy(), reward.astype(np.float64),
+        # the Mediator's observations are new arrays on every step: the acting player's is handed out as it is
+        return (self._own(self._obs), reward.astype(np.float64),
                 info.terminated.copy(), info.truncated.copy(), infos)
 
 
@@ -285,6 +308,10 @@ class PEECPursuerVectorEnv(_PEECVectorEnv):
     def __init__(self, num_envs: int = 1, evader_policy=None, config: PEECConfig | None = None):
         super().__init__(num_envs, config)
         self.evader_policy = evader_policy or ScriptedEvader()
+
+    @property
+    def _other_policy(self):
+        return self.evader_policy
 
     def step(self, actions):
         steer, query = actions
@@ -302,6 +329,10 @@ class PEECEvaderVectorEnv(_PEECVectorEnv):
     def __init__(self, num_envs: int = 1, pursuer_policy=None, config: PEECConfig | None = None):
         super().__init__(num_envs, config)
         self.pursuer_policy = pursuer_policy or ScriptedPursuer(30, self.config.game)
+
+    @property
+    def _other_policy(self):
+        return self.pursuer_policy
 
     def step(self, actions):
         steer_p, query = self.pursuer_policy(self._obs[0])

@@ -42,6 +42,11 @@ _DRAW_SHOOTING_RADIUS = 1
 _DRAW_START = 8             # start attempt k uses counters 8 + 6k ... 13 + 6k
 _DRAW_SHOT = 1 << 40        # the shot draw of step t uses counter 2^40 + t
 _MAX_START_ATTEMPTS = 1000
+_START_BLOCK = 4            # start attempts drawn at once
+#: What a reset draws first, in one hash: the two parameters, then the first block of start
+#: attempts (the counters already mixed, see episode_uniforms).
+_FIRST_DRAWS = splitmix64(np.concatenate([[_DRAW_SPEED_RATIO, _DRAW_SHOOTING_RADIUS],
+                                          _DRAW_START + np.arange(6 * _START_BLOCK)]).astype(_U64))
 
 
 def _scale(u, low, high):
@@ -61,7 +66,12 @@ def episode_uniforms(keys: np.ndarray, counters) -> np.ndarray:
     batch draws in one vectorised hash and one episode seed replays one episode exactly,
     whatever the policies do with their own randomness.
     """
-    bits = splitmix64(keys ^ splitmix64(np.asarray(counters).astype(_U64)))
+    return _mixed_uniforms(keys, splitmix64(np.asarray(counters).astype(_U64)))
+
+
+def _mixed_uniforms(keys: np.ndarray, mixed_counters: np.ndarray) -> np.ndarray:
+    """:func:`episode_uniforms` of counters already mixed by splitmix64 (constants mixed once)."""
+    bits = splitmix64(keys ^ mixed_counters)
     return (bits >> _U64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
@@ -74,25 +84,82 @@ def integrate_arc(x, y, psi, cos_psi, sin_psi, speed, u, dt: float):
     so a step costs two trigonometric calls per player.
     Returns the new x, y, wrapped psi, cos psi and sin psi.
     """
-    half = (0.5 * dt) * u / speed
+    # Written with in-place operations (fewer temporaries, the same arithmetic in the same order).
+    half = (0.5 * dt) * u
+    half /= speed
     sin_h, cos_h = np.sin(half), np.cos(half)
-    sinc_h = np.divide(sin_h, half, out=np.ones_like(half), where=half != 0)
-    chord = (speed * dt) * sinc_h
-    cos_mid = cos_psi * cos_h - sin_psi * sin_h
-    sin_mid = sin_psi * cos_h + cos_psi * sin_h
-    cos_new = cos_mid * cos_h - sin_mid * sin_h
-    sin_new = sin_mid * cos_h + cos_mid * sin_h
-    return x + chord * cos_mid, y + chord * sin_mid, wrap_angle(psi + 2.0 * half), cos_new, sin_new
+    # sinc h = sin h / h, 1 where h = 0 (a straight line), without a branch or a masked loop:
+    # there divide sin 0 = 0 by 0 + 1 and add 1; elsewhere add 0, which changes no bit
+    straight = half == 0
+    sinc_h = sin_h / (half + straight)
+    sinc_h += straight
+    chord = speed * dt
+    chord *= sinc_h
+    term = sin_psi * sin_h
+    cos_mid = cos_psi * cos_h
+    cos_mid -= term                            # cos psi cos h - sin psi sin h
+    sin_mid = sin_psi * cos_h
+    sin_mid += np.multiply(cos_psi, sin_h, out=term)    # sin psi cos h + cos psi sin h
+    cos_new = cos_mid * cos_h
+    cos_new -= np.multiply(sin_mid, sin_h, out=term)
+    sin_new = sin_mid * cos_h
+    sin_new += np.multiply(cos_mid, sin_h, out=term)
+    x_new = x + np.multiply(chord, cos_mid, out=term)
+    y_new = np.add(y, np.multiply(chord, sin_mid, out=chord), out=chord)
+    half *= 2.0
+    half += psi                                # psi + 2 h
+    return x_new, y_new, wrap_angle(half), cos_new, sin_new
 
 
 def min_distance_over_step(dx0, dy0, dx1, dy1) -> np.ndarray:
     """Minimum distance over a step of two players whose relative position (evader minus
     pursuer) moves linearly from (dx0, dy0) to (dx1, dy1)."""
+    # in-place operations: the same arithmetic as the comments, fewer temporaries
     ddx, ddy = dx1 - dx0, dy1 - dy0
-    denom = np.maximum(ddx * ddx + ddy * ddy, 1e-300)
-    s = np.minimum(np.maximum(-(dx0 * ddx + dy0 * ddy) / denom, 0.0), 1.0)
-    cx, cy = dx0 + s * ddx, dy0 + s * ddy
-    return np.sqrt(cx * cx + cy * cy)
+    denom = ddx * ddx
+    term = ddy * ddy
+    denom += term
+    np.maximum(denom, 1e-300, out=denom)       # max(ddx^2 + ddy^2, 1e-300)
+    s = dx0 * ddx
+    s += np.multiply(dy0, ddy, out=term)
+    np.negative(s, out=s)
+    s /= denom
+    np.minimum(np.maximum(s, 0.0, out=s), 1.0, out=s)  # clip(-(dx0 ddx + dy0 ddy) / denom, 0, 1)
+    cx = np.multiply(s, ddx, out=ddx)
+    cx += dx0
+    cy = np.multiply(s, ddy, out=ddy)
+    cy += dy0                                  # (dx0, dy0) + s (ddx, ddy)
+    cx *= cx
+    cy *= cy
+    cx += cy
+    return np.sqrt(cx, out=cx)
+
+
+@dataclass
+class Starts:
+    """The start of k episodes, drawn from their episode seeds (:meth:`PEECGame.draw_starts`),
+    to be placed into slots (:meth:`PEECGame.start`): drawing many at once and placing a few
+    at a time is how the vector env restarts ended episodes cheaply."""
+
+    seeds: np.ndarray            # (k,) int64
+    keys: np.ndarray             # (k,) uint64: the keys of their random streams
+    speed_ratio: np.ndarray      # (k,) rho
+    shooting_radius: np.ndarray  # (k,) r_sh
+    x: np.ndarray                # (2, k), the player axis first as in the game: row PURSUER, row EVADER
+    y: np.ndarray
+    psi: np.ndarray
+    cos_psi: np.ndarray
+    sin_psi: np.ndarray
+
+    PLAYER_ARRAYS = ("x", "y", "psi", "cos_psi", "sin_psi")
+
+    def __len__(self) -> int:
+        return len(self.seeds)
+
+    def take(self, lanes) -> Starts:
+        """The starts number ``lanes`` (a slice or indices)."""
+        return Starts(self.seeds[lanes], self.keys[lanes], self.speed_ratio[lanes], self.shooting_radius[lanes],
+                      *(getattr(self, name)[:, lanes] for name in self.PLAYER_ARRAYS))
 
 
 @dataclass
@@ -168,6 +235,9 @@ class PEECGame:
         self.outcome = np.full(n, TIMEOUT, dtype=np.int8)  # not started counts as over
         self.seeds = np.zeros(n, dtype=np.int64)
         self.keys = np.zeros(n, dtype=_U64)
+        # bounds of a block of start attempts: (x, y, psi) of both players, _START_BLOCK times
+        self._start_low = np.tile([0.0, 0.0, -np.pi], 2 * _START_BLOCK)
+        self._start_high = np.tile([self.config.width, self.config.height, np.pi], 2 * _START_BLOCK)
 
     # -- state -----------------------------------------------------------------------------
 
@@ -250,43 +320,62 @@ class PEECGame:
         ``speed_ratio``, ``shooting_radius`` (scalars or one value per slot) and
         ``pursuer_state`` / ``evader_state`` ((3,) or (k, 3): x, y, psi) pin a scenario.
         """
+        idx = None if indices is None else np.atleast_1d(np.asarray(indices, dtype=np.int64))
+        k = self.num_episodes if idx is None else len(idx)
+        self.start(self.draw_starts(np.broadcast_to(np.asarray(seeds, dtype=np.int64), (k,)),
+                                    speed_ratio=speed_ratio, shooting_radius=shooting_radius,
+                                    pursuer_state=pursuer_state, evader_state=evader_state), idx)
+
+    def draw_starts(self, seeds, *, speed_ratio=None, shooting_radius=None, pursuer_state=None,
+                    evader_state=None) -> Starts:
+        """The starts of the episodes ``seeds`` (k,), with the pins of :meth:`reset`; changes nothing."""
         cfg = self.config
-        idx = np.arange(self.num_episodes) if indices is None else np.atleast_1d(np.asarray(indices, dtype=np.int64))
-        k = len(idx)
-        seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), (k,)).copy()
-        if np.any(seeds < 0):
+        seeds = np.array(seeds, dtype=np.int64, ndmin=1)
+        if (seeds < 0).any():
             raise ValueError("episode seeds must be >= 0")
+        k = len(seeds)
         keys = episode_keys(seeds)
-        params = episode_uniforms(keys[:, None], np.array([_DRAW_SPEED_RATIO, _DRAW_SHOOTING_RADIUS])[None, :])
-        rho = _scale(params[:, 0], *cfg.speed_ratio) if speed_ratio is None else speed_ratio
-        r_sh = _scale(params[:, 1], *cfg.shooting_radius) if shooting_radius is None else shooting_radius
-        start = self._draw_starts(keys, pursuer_state, evader_state)  # (k, 6)
+        first = _mixed_uniforms(keys[:, None], _FIRST_DRAWS[None, :])  # (k, 2 + 6 * _START_BLOCK)
+        rho = (_scale(first[:, 0], *cfg.speed_ratio) if speed_ratio is None
+               else np.broadcast_to(np.asarray(speed_ratio, dtype=float), (k,)))
+        r_sh = (_scale(first[:, 1], *cfg.shooting_radius) if shooting_radius is None
+                else np.broadcast_to(np.asarray(shooting_radius, dtype=float), (k,)))
+        start = self._draw_starts(keys, first[:, 2:], pursuer_state, evader_state)  # (k, 6)
         psi = wrap_angle(start[:, [2, 5]].T)
-        self.x[:, idx], self.y[:, idx], self.psi[:, idx] = start[:, [0, 3]].T, start[:, [1, 4]].T, psi
-        self.cos_psi[:, idx], self.sin_psi[:, idx] = np.cos(psi), np.sin(psi)
-        self.speed_ratio[idx] = rho
-        self.speed[EVADER, idx] = self.speed_ratio[idx] * cfg.reference_speed
-        self.shooting_radius[idx] = r_sh
-        self.seeds[idx] = seeds
-        self.keys[idx] = keys
+        return Starts(seeds, keys, rho, r_sh, start[:, [0, 3]].T, start[:, [1, 4]].T, psi, np.cos(psi), np.sin(psi))
+
+    def start(self, starts: Starts, indices=None) -> None:
+        """Start the episodes ``starts`` in the slots ``indices`` (default: all), one start per slot."""
+        idx = slice(None) if indices is None else indices
+        for name in Starts.PLAYER_ARRAYS:
+            getattr(self, name)[:, idx] = getattr(starts, name)
+        self.speed_ratio[idx] = starts.speed_ratio
+        self.speed[EVADER, idx] = starts.speed_ratio * self.config.reference_speed
+        self.shooting_radius[idx] = starts.shooting_radius
+        self.seeds[idx] = starts.seeds
+        self.keys[idx] = starts.keys
         self.step_count[idx] = 0
         self.outcome[idx] = RUNNING
 
-    def _draw_starts(self, keys, pursuer_state, evader_state) -> np.ndarray:
+    def _draw_starts(self, keys, first_block, pursuer_state, evader_state) -> np.ndarray:
         """(k, 6) start states: uniform positions and headings, redrawn until the players are
-        ``min_initial_distance`` apart; attempts are drawn in blocks of four for all episodes."""
+        ``min_initial_distance`` apart; attempts are drawn in blocks of four for all episodes
+        (``first_block``: the uniforms of the first block, drawn with the parameters)."""
         cfg = self.config
         k = len(keys)
-        block = 4
-        low = np.tile([0.0, 0.0, -np.pi], 2 * block)
-        high = np.tile([cfg.width, cfg.height, np.pi], 2 * block)
+        block = _START_BLOCK
+        low, high = self._start_low, self._start_high
         pins_p = None if pursuer_state is None else np.broadcast_to(np.asarray(pursuer_state, float), (k, 3))
         pins_e = None if evader_state is None else np.broadcast_to(np.asarray(evader_state, float), (k, 3))
         start = np.empty((k, 6))
         pending = np.arange(k)
         for first in range(0, _MAX_START_ATTEMPTS, block):
-            counters = _DRAW_START + 6 * first + np.arange(6 * block)
-            cand = _scale(episode_uniforms(keys[pending, None], counters[None, :]), low, high)
+            if first == 0:
+                uniforms = first_block
+            else:
+                counters = _DRAW_START + 6 * first + np.arange(6 * block)
+                uniforms = episode_uniforms(keys[pending, None], counters[None, :])
+            cand = _scale(uniforms, low, high)
             cand = cand.reshape(len(pending), block, 6)
             if pins_p is not None:
                 cand[:, :, :3] = pins_p[pending, None, :]
@@ -314,9 +403,11 @@ class PEECGame:
         steer = np.empty((2, n))
         steer[PURSUER] = steer_pursuer
         steer[EVADER] = steer_evader
-        steer = np.minimum(np.maximum(steer, -1.0), 1.0)  # (2, B): a_p, a_e
-        q = np.broadcast_to(np.asarray(query).reshape(-1), (n,)).astype(bool)
+        np.minimum(np.maximum(steer, -1.0, out=steer), 1.0, out=steer)  # (2, B): a_p, a_e
+        query = np.asarray(query)
+        q = query.astype(bool) if query.shape == (n,) else np.broadcast_to(query.reshape(-1), (n,)).astype(bool)
         if not all_active:
+            frozen = ~active
             q &= active
         dt, W, H = cfg.dt, cfg.width, cfg.height
 
@@ -364,14 +455,17 @@ class PEECGame:
         if all_active:
             self.x, self.y, self.psi, self.cos_psi, self.sin_psi = xc, yc, psi1, cos1, sin1
         else:  # only running episodes move; the ended ones are frozen and earn nothing
-            self.x, self.y = np.where(active, xc, x0), np.where(active, yc, y0)
-            self.psi = np.where(active, psi1, self.psi)
-            self.cos_psi, self.sin_psi = np.where(active, cos1, self.cos_psi), np.where(active, sin1, self.sin_psi)
+            for new, old in ((xc, x0), (yc, y0), (psi1, self.psi), (cos1, self.cos_psi), (sin1, self.sin_psi)):
+                np.copyto(new, old, where=frozen)
+            self.x, self.y, self.psi, self.cos_psi, self.sin_psi = xc, yc, psi1, cos1, sin1
             hit &= active
-            r_p, r_e = r_p * active, r_e * active
+            r_p *= active
+            r_e *= active
             cost *= active
-            distance = np.where(active, distance, self.distance())
-            min_dist = np.where(active, min_dist, np.nan)
+            still = np.flatnonzero(frozen)
+            dx, dy = x0[EVADER, still] - x0[PURSUER, still], y0[EVADER, still] - y0[PURSUER, still]
+            distance[still] = np.sqrt(dx * dx + dy * dy)
+            min_dist[frozen] = np.nan
         self.step_count = new_t
         self.outcome = outcome
 

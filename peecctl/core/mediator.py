@@ -42,6 +42,13 @@ class Mediator:
 
     ``features`` maps "pursuer" / "evader" to the derived features
     (:mod:`peecctl.core.features`) appended to that player's internal state (default: none).
+
+    Both players' internal states are built in one pass per field into a buffer with one row
+    per field (contiguous), then transposed into the (B, fields) arrays handed out. The fields
+    of the last observation (opponent position and heading, as cos / sin) are computed once,
+    when it happens (:meth:`reset`, :meth:`update`); the fields both players share (elapsed,
+    time, observed_now) once for both. The state arrays (``last_evader_state``, ...) are the
+    Mediator's own: change them through its methods, which keep those fields in step.
     """
 
     def __init__(self, game: PEECGame, features: dict[str, tuple[str, ...]] | None = None):
@@ -49,18 +56,28 @@ class Mediator:
         features = features or {}
         self.features = {role: tuple(features.get(role, ())) for role in ("pursuer", "evader")}
         n = game.num_episodes
-        self.last_evader_state = np.zeros((n, 3))   # the pursuer's last observation of the evader
-        self.last_pursuer_state = np.zeros((n, 3))  # the evader's last observation of the pursuer
+        # what each player last observed of the other, (2, B, 3): x, y, psi; row PURSUER is
+        # the pursuer's observation of the evader, row EVADER the evader's of the pursuer
+        self._last = np.zeros((2, n, 3))
         self.t0 = np.zeros(n, dtype=np.int64)
         self.observed_now = np.zeros(n, dtype=bool)
+        self._new_rows()
+
+    @property
+    def last_evader_state(self) -> np.ndarray:
+        """(B, 3): the pursuer's last observation of the evader (x, y, psi at t0)."""
+        return self._last[PURSUER]
+
+    @property
+    def last_pursuer_state(self) -> np.ndarray:
+        """(B, 3): the evader's last observation of the pursuer."""
+        return self._last[EVADER]
 
     def reset(self, indices=None) -> None:
         """Call after ``game.reset(...)`` for the same slots: both players know the start state."""
-        idx = slice(None) if indices is None else np.atleast_1d(indices)
-        self.last_evader_state[idx] = self.game.evader_state[idx]
-        self.last_pursuer_state[idx] = self.game.pursuer_state[idx]
-        self.t0[idx] = self.game.step_count[idx]
-        self.observed_now[idx] = True
+        lanes = slice(None) if indices is None else np.atleast_1d(indices)
+        self._observe(lanes)
+        self.observed_now[lanes] = True
 
     STATE_ARRAYS = ("last_evader_state", "last_pursuer_state", "t0", "observed_now")
 
@@ -68,21 +85,53 @@ class Mediator:
         return {name: getattr(self, name).copy() for name in self.STATE_ARRAYS}
 
     def load_state_dict(self, state: dict) -> None:
-        for name in self.STATE_ARRAYS:
-            setattr(self, name, np.array(state[name]))
+        self._last = np.stack([np.array(state["last_evader_state"], float), np.array(state["last_pursuer_state"], float)])
+        self.t0, self.observed_now = np.array(state["t0"]), np.array(state["observed_now"])
+        self._new_rows()
 
     def keep_lanes(self, lanes) -> None:
         """Keep only the episode slots ``lanes``, as :meth:`PEECGame.keep_lanes` (call both)."""
-        for name in self.STATE_ARRAYS:
-            setattr(self, name, getattr(self, name)[np.asarray(lanes, dtype=np.int64)])
+        lanes = np.asarray(lanes, dtype=np.int64)
+        self._last, self.t0, self.observed_now = self._last[:, lanes], self.t0[lanes], self.observed_now[lanes]
+        self._new_rows()
 
     def update(self, info: StepInfo) -> None:
         """Record what the step revealed: a survived query shows both players the full state."""
         seen = info.observed
-        self.last_evader_state[seen] = self.game.evader_state[seen]
-        self.last_pursuer_state[seen] = self.game.pursuer_state[seen]
-        self.t0[seen] = self.game.step_count[seen]
+        lanes = np.flatnonzero(seen)
+        if len(lanes):
+            self._observe(lanes)
         self.observed_now = np.where(info.active, seen, self.observed_now)
+
+    def _observe(self, lanes) -> None:
+        """Both players observe each other's current state in ``lanes`` (indices or a slice)."""
+        g = self.game
+        # (2, k): row PURSUER the evader's state (what the pursuer sees), row EVADER the pursuer's
+        seen = g.x[::-1, lanes], g.y[::-1, lanes], g.psi[::-1, lanes]
+        for column, values in enumerate(seen):
+            self._last[:, lanes, column] = values
+        self.t0[lanes] = g.step_count[lanes]
+        self._last_observed_rows(lanes, *seen)
+
+    def _new_rows(self) -> None:
+        """The row buffer (player, field, episode) for the current batch size, its constant
+        fields filled, the last observations' fields computed from the state arrays."""
+        cfg = self.game.config
+        self._rows = np.empty((2, OBSERVATION_DIM, len(self.t0)), dtype=np.float32)
+        self._rows[:, FIELD["pursuer_speed"]] = 1.0
+        self._rows[:, FIELD["capture_radius"]] = cfg.capture_radius * (1.0 / cfg.width)
+        last = self._last
+        self._last_observed_rows(slice(None), last[..., 0], last[..., 1], last[..., 2])
+
+    def _last_observed_rows(self, lanes, x, y, psi) -> None:
+        """The opponent_* fields of both players in ``lanes`` from the observed states there,
+        (2, k) each (row PURSUER: the pursuer's observation of the evader)."""
+        cfg = self.game.config
+        rows = self._rows
+        rows[:, _OPPONENT_X, lanes] = x * (1.0 / cfg.width)
+        rows[:, _OPPONENT_Y, lanes] = y * (1.0 / cfg.height)
+        rows[:, _OPPONENT_COS, lanes] = np.cos(psi)
+        rows[:, _OPPONENT_SIN, lanes] = np.sin(psi)
 
     def elapsed_steps(self) -> np.ndarray:
         """t - t0 in steps."""
@@ -107,55 +156,63 @@ class Mediator:
         self,
         pursuer_estimate: OpponentEstimate | None = None,
         evader_estimate: OpponentEstimate | None = None,
+        column_major: tuple[str, ...] = (),
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The internal states (B, 18 + derived features) of the pursuer and the evader, float32.
+        """The internal states (B, 18 + derived features) of the pursuer and the evader, float32
+        (new arrays on every call).
 
         Without an estimate (opponent model off), the estimate is the last observed position
         with sigma 0. When the opponent was just observed (t = t0), the estimate is the
-        observation itself with sigma 0, whatever a model says.
+        observation itself with sigma 0, whatever a model says. The roles in ``column_major``
+        get their states column-major (Fortran order: each field contiguous, the same values),
+        for a consumer that reads them field by field; the others row-major (C order).
         """
-        return (
-            self._with_features("pursuer", self._build(PURSUER, self.last_evader_state, pursuer_estimate)),
-            self._with_features("evader", self._build(EVADER, self.last_pursuer_state, evader_estimate)),
-        )
+        g, cfg, rows = self.game, self.game.config, self._rows
+        inv_w, inv_h = 1.0 / cfg.width, 1.0 / cfg.height
+        elapsed = self.elapsed_steps()
+        rows[:, _OWN_X] = g.x * inv_w
+        rows[:, _OWN_Y] = g.y * inv_h
+        rows[:, _OWN_COS] = g.cos_psi
+        rows[:, _OWN_SIN] = g.sin_psi
+        rows[:, _ELAPSED] = elapsed / g.max_steps
+        rows[:, _TIME] = g.step_count / g.max_steps
+        rows[:, _OBSERVED_NOW] = self.observed_now
+        rows[:, _EVADER_SPEED] = g.speed_ratio
+        rows[:, _SHOOTING_RADIUS] = g.shooting_radius * inv_w
+        just_seen = None
+        for player, estimate in ((PURSUER, pursuer_estimate), (EVADER, evader_estimate)):
+            own = rows[player]
+            if estimate is None:  # the last observation, sigma 0
+                own[_ESTIMATE_X:_ESTIMATE_Y + 1] = own[_OPPONENT_X:_OPPONENT_Y + 1]
+                own[_SIGMA] = 0.0
+            else:  # the model's estimate, but the observation itself where just observed
+                if just_seen is None:
+                    just_seen = elapsed == 0
+                scale = (inv_w, inv_h)
+                own[_ESTIMATE_X:_ESTIMATE_Y + 1] = np.clip(np.asarray(estimate.position, float) * scale, 0.0, 1.0).T
+                own[_SIGMA] = np.clip(np.asarray(estimate.sigma, float) * inv_w, 0.0, SIGMA_MAX)
+                np.copyto(own[_ESTIMATE_X:_ESTIMATE_Y + 1], own[_OPPONENT_X:_OPPONENT_Y + 1], where=just_seen)
+                np.copyto(own[_SIGMA], 0.0, where=just_seen)
+        return tuple(self._handed_out(role, rows[player], role in column_major)
+                     for role, player in (("pursuer", PURSUER), ("evader", EVADER)))
 
     def observation_dim(self, role: str) -> int:
         """Width of ``role``'s internal state: SPEC's 18 fields and its derived features."""
         return observation_dim(self.features[role])
 
-    def _with_features(self, role: str, obs: np.ndarray) -> np.ndarray:
-        if not self.features[role]:
-            return obs
-        return np.concatenate([obs, derived_features(obs, self.features[role], self.game.config)], axis=1)
+    def _handed_out(self, role: str, rows: np.ndarray, column_major: bool) -> np.ndarray:
+        """A player's rows (fields, B) as its internal states (B, fields + derived features), a new array."""
+        if self.features[role]:
+            derived = derived_features(rows.T, self.features[role], self.game.config)
+            if column_major:
+                return np.concatenate([rows, derived.T]).T
+            return np.concatenate([rows.T, derived], axis=1)
+        return rows.copy().T if column_major else rows.T.copy()
 
-    def _build(self, player: int, last_opponent: np.ndarray, estimate: OpponentEstimate | None) -> np.ndarray:
-        g, cfg = self.game, self.game.config
-        n = g.num_episodes
-        inv_w, inv_h = 1.0 / cfg.width, 1.0 / cfg.height
-        elapsed = self.elapsed_steps()
-        obs = np.empty((n, OBSERVATION_DIM), dtype=np.float32)
-        obs[:, 0] = g.x[player] * inv_w
-        obs[:, 1] = g.y[player] * inv_h
-        obs[:, 2] = g.cos_psi[player]
-        obs[:, 3] = g.sin_psi[player]
-        obs[:, 4] = last_opponent[:, 0] * inv_w
-        obs[:, 5] = last_opponent[:, 1] * inv_h
-        obs[:, 6] = np.cos(last_opponent[:, 2])
-        obs[:, 7] = np.sin(last_opponent[:, 2])
-        obs[:, 8] = elapsed / g.max_steps
-        if estimate is None:
-            obs[:, 9:11] = obs[:, 4:6]
-            obs[:, 11] = 0.0
-        else:
-            just_seen = elapsed == 0
-            position = np.asarray(estimate.position, float)
-            obs[:, 9] = np.where(just_seen, obs[:, 4], np.clip(position[:, 0] * inv_w, 0.0, 1.0))
-            obs[:, 10] = np.where(just_seen, obs[:, 5], np.clip(position[:, 1] * inv_h, 0.0, 1.0))
-            obs[:, 11] = np.where(just_seen, 0.0, np.clip(np.asarray(estimate.sigma, float) * inv_w, 0.0, SIGMA_MAX))
-        obs[:, 12] = g.step_count / g.max_steps
-        obs[:, 13] = self.observed_now
-        obs[:, 14] = 1.0
-        obs[:, 15] = g.speed_ratio
-        obs[:, 16] = cfg.capture_radius * inv_w
-        obs[:, 17] = g.shooting_radius * inv_w
-        return obs
+
+_OWN_X, _OWN_Y, _OWN_COS, _OWN_SIN = (FIELD[name] for name in ("own_x", "own_y", "own_cos_psi", "own_sin_psi"))
+_OPPONENT_X, _OPPONENT_Y, _OPPONENT_COS, _OPPONENT_SIN = (
+    FIELD[name] for name in ("opponent_x", "opponent_y", "opponent_cos_psi", "opponent_sin_psi"))
+_ELAPSED, _TIME, _OBSERVED_NOW = FIELD["elapsed"], FIELD["time"], FIELD["observed_now"]
+_ESTIMATE_X, _ESTIMATE_Y, _SIGMA = FIELD["estimate_x"], FIELD["estimate_y"], FIELD["sigma"]
+_EVADER_SPEED, _SHOOTING_RADIUS = FIELD["evader_speed"], FIELD["shooting_radius"]

@@ -5,6 +5,11 @@ Each works on batches of internal states (B, obs_dim) from the Mediator and acce
 observation (obs_dim,) too; they read only SPEC section 3's fields (the first
 OBSERVATION_DIM columns), so an internal state with derived features appended works as well.
 :mod:`peecctl.core.agents.reference` turns them into the named reference players.
+
+The two scripted players compute each row from that row alone, field by field, whatever the
+memory layout: ``column_major = True`` tells the Gymnasium vector views to hand them their
+internal states column-major (each field contiguous: faster to read field by field, the same
+values).
 """
 
 from __future__ import annotations
@@ -22,13 +27,22 @@ STEERING_GAIN = 2.0
 WALL_MARGIN = 0.12
 
 
+_X, _Y = FIELD["own_x"], FIELD["own_y"]
+_ESTIMATE_X, _ESTIMATE_Y = FIELD["estimate_x"], FIELD["estimate_y"]
+_COS, _SIN, _TIME = FIELD["own_cos_psi"], FIELD["own_sin_psi"], FIELD["time"]
+
+
 def _heading(obs: np.ndarray) -> np.ndarray:
-    return np.arctan2(obs[:, FIELD["own_sin_psi"]], obs[:, FIELD["own_cos_psi"]])
+    return np.arctan2(obs[:, _SIN], obs[:, _COS])
 
 
 def steer_towards(obs: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """Steering in [-1, 1] that turns the player's heading towards ``direction`` (B, 2)."""
-    error = wrap_angle(np.arctan2(direction[:, 1], direction[:, 0]) - _heading(obs))
+    return _steer(obs, direction[:, 0], direction[:, 1])
+
+
+def _steer(obs: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    error = wrap_angle(np.arctan2(dy, dx) - _heading(obs))
     return np.clip(STEERING_GAIN * error, -1.0, 1.0)
 
 
@@ -40,6 +54,8 @@ class ScriptedPursuer:
     observation.
     """
 
+    column_major = True  # reads its internal state field by field (see the module docstring)
+
     def __init__(self, query_every: int = 30, game: GameConfig | None = None):
         if query_every < 0:
             raise ValueError("query_every must be >= 0")
@@ -49,12 +65,11 @@ class ScriptedPursuer:
     def __call__(self, obs: np.ndarray):
         single = obs.ndim == 1
         obs = np.atleast_2d(obs)
-        own = obs[:, [FIELD["own_x"], FIELD["own_y"]]]
-        target = obs[:, [FIELD["estimate_x"], FIELD["estimate_y"]]]
-        steer = steer_towards(obs, target - own)
-        t = np.rint(obs[:, FIELD["time"]] * self.max_steps).astype(np.int64)
+        steer = _steer(obs, obs[:, _ESTIMATE_X] - obs[:, _X], obs[:, _ESTIMATE_Y] - obs[:, _Y])
+        t = np.rint(obs[:, _TIME] * self.max_steps).astype(np.int64)
         if self.query_every:
-            query = ((t > 0) & (t % self.query_every == 0)).astype(np.int64)
+            k = self.query_every
+            query = ((t > 0) & (t - t // k * k == 0)).astype(np.int64)  # t % k == 0, with the faster floor division
         else:
             query = np.zeros(len(obs), dtype=np.int64)
         if single:
@@ -67,16 +82,18 @@ class ScriptedEvader:
     is the last observed position without an opponent model), and away from every wall closer
     than ``WALL_MARGIN`` W, harder the closer it is."""
 
+    column_major = True  # reads its internal state field by field (see the module docstring)
+
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         single = obs.ndim == 1
         obs = np.atleast_2d(obs)
-        own = obs[:, [FIELD["own_x"], FIELD["own_y"]]]
-        threat = obs[:, [FIELD["estimate_x"], FIELD["estimate_y"]]]
-        away = own - threat
-        away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-6)
+        own = obs[:, [_X, _Y]]
+        away = own - obs[:, [_ESTIMATE_X, _ESTIMATE_Y]]
+        ax, ay = away[:, 0], away[:, 1]
+        away /= np.maximum(np.sqrt(ax * ax + ay * ay), 1e-6)[:, None]  # the norm, as np.linalg.norm, less its overhead
         # Each wall closer than WALL_MARGIN pushes inwards, harder the closer it is.
-        push_low = np.clip(1.0 - own / WALL_MARGIN, 0.0, None)
-        push_high = np.clip(1.0 - (1.0 - own) / WALL_MARGIN, 0.0, None)
+        push_low = np.maximum(1.0 - own / WALL_MARGIN, 0.0)
+        push_high = np.maximum(1.0 - (1.0 - own) / WALL_MARGIN, 0.0)
         direction = away + 3.0 * (push_low - push_high)
         steer = steer_towards(obs, direction)
         return steer.astype(np.float32)[:1] if single else steer
