@@ -278,10 +278,9 @@ class _PEECVectorEnv(VectorEnv):
             raise gym.error.ResetNeeded("call reset() before step()")
         restart = np.flatnonzero(self._needs_reset)
         info = self.game.step(steer_p, steer_e, query)  # episodes that ended last step are frozen
-        self.mediator.update(info)
         if len(restart):
             self.game.start(self._next_starts(len(restart)), restart)
-            self.mediator.reset(restart)
+        self.mediator.update(info, restarted=restart)
         self._needs_reset = info.terminated | info.truncated
         self._obs = self._observations()
         reward = info.reward_pursuer if self.player == "pursuer" else info.reward_evader

@@ -30,10 +30,13 @@ def wrap_angle(psi):
 def splitmix64(x: np.ndarray) -> np.ndarray:
     """The splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
     with np.errstate(over="ignore"):
-        x = x + _U64(0x9E3779B97F4A7C15)
-        x = (x ^ (x >> _U64(30))) * _U64(0xBF58476D1CE4E5B9)
-        x = (x ^ (x >> _U64(27))) * _U64(0x94D049BB133111EB)
-    return x ^ (x >> _U64(31))
+        x = x + _U64(0x9E3779B97F4A7C15)  # a new array: the input is left alone, the rest is in place
+        x ^= x >> _U64(30)
+        x *= _U64(0xBF58476D1CE4E5B9)
+        x ^= x >> _U64(27)
+        x *= _U64(0x94D049BB133111EB)
+        x ^= x >> _U64(31)
+    return x
 
 
 # Counters of an episode's random stream: which draw is which.
@@ -41,6 +44,7 @@ _DRAW_SPEED_RATIO = 0
 _DRAW_SHOOTING_RADIUS = 1
 _DRAW_START = 8             # start attempt k uses counters 8 + 6k ... 13 + 6k
 _DRAW_SHOT = 1 << 40        # the shot draw of step t uses counter 2^40 + t
+_SHOT_TABLE_STEPS = 1 << 16  # up to this many steps per episode the shot counters are mixed once, at start
 _MAX_START_ATTEMPTS = 1000
 _START_BLOCK = 4            # start attempts drawn at once
 #: What a reset draws first, in one hash: the two parameters, then the first block of start
@@ -238,6 +242,9 @@ class PEECGame:
         # bounds of a block of start attempts: (x, y, psi) of both players, _START_BLOCK times
         self._start_low = np.tile([0.0, 0.0, -np.pi], 2 * _START_BLOCK)
         self._start_high = np.tile([self.config.width, self.config.height, np.pi], 2 * _START_BLOCK)
+        # the shot counters of every step, mixed (see episode_uniforms), when there are not too many
+        self._shot_counters = (splitmix64(_DRAW_SHOT + np.arange(self.max_steps, dtype=_U64))
+                               if self.max_steps <= _SHOT_TABLE_STEPS else None)
 
     # -- state -----------------------------------------------------------------------------
 
@@ -432,7 +439,11 @@ class PEECGame:
         asking = np.flatnonzero(asks)
         if len(asking):
             p_shot = np.exp2(-distance[asking] / self.shooting_radius[asking])
-            draw = episode_uniforms(self.keys[asking], _DRAW_SHOT + self.step_count[asking])
+            t = self.step_count[asking]
+            if self._shot_counters is None:
+                draw = episode_uniforms(self.keys[asking], _DRAW_SHOT + t)
+            else:
+                draw = _mixed_uniforms(self.keys[asking], self._shot_counters[t])
             shot[asking] = draw < p_shot
         observed = asks & ~shot
 

@@ -75,7 +75,7 @@ class Mediator:
 
     def reset(self, indices=None) -> None:
         """Call after ``game.reset(...)`` for the same slots: both players know the start state."""
-        lanes = slice(None) if indices is None else np.atleast_1d(indices)
+        lanes = np.arange(len(self.t0)) if indices is None else np.atleast_1d(np.asarray(indices, dtype=np.int64))
         self._observe(lanes)
         self.observed_now[lanes] = True
 
@@ -95,43 +95,46 @@ class Mediator:
         self._last, self.t0, self.observed_now = self._last[:, lanes], self.t0[lanes], self.observed_now[lanes]
         self._new_rows()
 
-    def update(self, info: StepInfo) -> None:
-        """Record what the step revealed: a survived query shows both players the full state."""
-        seen = info.observed
-        lanes = np.flatnonzero(seen)
+    def update(self, info: StepInfo, restarted=None) -> None:
+        """Record what the step revealed: a survived query shows both players the full state.
+
+        ``restarted``: slots whose episodes the game started anew after the step, handled as
+        :meth:`reset` of them after this update would (in one pass with the observations).
+        """
+        lanes = np.flatnonzero(info.observed)
+        self.observed_now = np.where(info.active, info.observed, self.observed_now)
+        if restarted is not None and len(restarted):
+            restarted = np.atleast_1d(np.asarray(restarted, dtype=np.int64))
+            lanes = np.concatenate([lanes, restarted])
+            self.observed_now[restarted] = True
         if len(lanes):
             self._observe(lanes)
-        self.observed_now = np.where(info.active, seen, self.observed_now)
 
-    def _observe(self, lanes) -> None:
-        """Both players observe each other's current state in ``lanes`` (indices or a slice)."""
+    def _observe(self, lanes: np.ndarray) -> None:
+        """Both players observe each other's current state in the slots ``lanes`` (indices)."""
         g = self.game
         # (2, k): row PURSUER the evader's state (what the pursuer sees), row EVADER the pursuer's
-        seen = g.x[::-1, lanes], g.y[::-1, lanes], g.psi[::-1, lanes]
+        seen = [values[::-1].take(lanes, axis=1) for values in (g.x, g.y, g.psi)]
         for column, values in enumerate(seen):
             self._last[:, lanes, column] = values
         self.t0[lanes] = g.step_count[lanes]
-        self._last_observed_rows(lanes, *seen)
+        for field, values in enumerate(self._opponent_fields(*seen)):
+            self._rows[:, _OPPONENT_X + field, lanes] = values
 
     def _new_rows(self) -> None:
         """The row buffer (player, field, episode) for the current batch size, its constant
         fields filled, the last observations' fields computed from the state arrays."""
         cfg = self.game.config
         self._rows = np.empty((2, OBSERVATION_DIM, len(self.t0)), dtype=np.float32)
-        self._rows[:, FIELD["pursuer_speed"]] = 1.0
-        self._rows[:, FIELD["capture_radius"]] = cfg.capture_radius * (1.0 / cfg.width)
-        last = self._last
-        self._last_observed_rows(slice(None), last[..., 0], last[..., 1], last[..., 2])
+        self._rows[:, _PURSUER_SPEED] = 1.0
+        self._rows[:, _CAPTURE_RADIUS] = cfg.capture_radius * (1.0 / cfg.width)
+        for field, values in enumerate(self._opponent_fields(*np.moveaxis(self._last, -1, 0))):
+            self._rows[:, _OPPONENT_X + field] = values
 
-    def _last_observed_rows(self, lanes, x, y, psi) -> None:
-        """The opponent_* fields of both players in ``lanes`` from the observed states there,
-        (2, k) each (row PURSUER: the pursuer's observation of the evader)."""
+    def _opponent_fields(self, x, y, psi) -> tuple[np.ndarray, ...]:
+        """opponent_x, opponent_y, opponent_cos_psi, opponent_sin_psi of the observed states (x, y, psi)."""
         cfg = self.game.config
-        rows = self._rows
-        rows[:, _OPPONENT_X, lanes] = x * (1.0 / cfg.width)
-        rows[:, _OPPONENT_Y, lanes] = y * (1.0 / cfg.height)
-        rows[:, _OPPONENT_COS, lanes] = np.cos(psi)
-        rows[:, _OPPONENT_SIN, lanes] = np.sin(psi)
+        return x * (1.0 / cfg.width), y * (1.0 / cfg.height), np.cos(psi), np.sin(psi)
 
     def elapsed_steps(self) -> np.ndarray:
         """t - t0 in steps."""
@@ -167,9 +170,10 @@ class Mediator:
         get their states column-major (Fortran order: each field contiguous, the same values),
         for a consumer that reads them field by field; the others row-major (C order).
         """
-        g, cfg, rows = self.game, self.game.config, self._rows
+        g, cfg = self.game, self.game.config
         inv_w, inv_h = 1.0 / cfg.width, 1.0 / cfg.height
         elapsed = self.elapsed_steps()
+        rows = self._rows  # (player, field, episode); the opponent_* and constant fields are in place
         rows[:, _OWN_X] = g.x * inv_w
         rows[:, _OWN_Y] = g.y * inv_h
         rows[:, _OWN_COS] = g.cos_psi
@@ -215,4 +219,5 @@ _OPPONENT_X, _OPPONENT_Y, _OPPONENT_COS, _OPPONENT_SIN = (
     FIELD[name] for name in ("opponent_x", "opponent_y", "opponent_cos_psi", "opponent_sin_psi"))
 _ELAPSED, _TIME, _OBSERVED_NOW = FIELD["elapsed"], FIELD["time"], FIELD["observed_now"]
 _ESTIMATE_X, _ESTIMATE_Y, _SIGMA = FIELD["estimate_x"], FIELD["estimate_y"], FIELD["sigma"]
-_EVADER_SPEED, _SHOOTING_RADIUS = FIELD["evader_speed"], FIELD["shooting_radius"]
+_PURSUER_SPEED, _EVADER_SPEED = FIELD["pursuer_speed"], FIELD["evader_speed"]
+_CAPTURE_RADIUS, _SHOOTING_RADIUS = FIELD["capture_radius"], FIELD["shooting_radius"]
