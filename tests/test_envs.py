@@ -8,6 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import peecctl  # noqa: F401  (registers the ids)
+from peecctl.core import envs
 from peecctl.core.envs import EVADER_ID, PURSUER_ID, HybridActionToBox
 from peecctl.core.game import PEECGame
 from peecctl.core.mediator import FIELD
@@ -127,3 +128,45 @@ def test_hybrid_box_wrapper_queries_when_the_second_component_is_positive():
     assert env.action(np.array([0.2, 0.0]))[1] == 0
     _, _, _, _, info = env.step(np.array([0.0, 0.9], np.float32))
     assert info["query"] is True
+
+
+@pytest.mark.parametrize("block", [5, envs.SEED_BLOCK])
+@pytest.mark.parametrize("env_id", [PURSUER_ID, EVADER_ID])
+def test_vector_env_episode_seeds_come_from_np_random_in_order(env_id, block, monkeypatch):
+    # seeds are drawn ahead in blocks, but every episode gets the seed it would get one reset at a time
+    monkeypatch.setattr(envs, "SEED_BLOCK", block)
+    env = gym.make_vec(env_id, num_envs=16, vectorization_mode="vector_entry_point").unwrapped
+    env.reset(seed=3)
+    expected = iter(gym.utils.seeding.np_random(3)[0].integers(0, 2**62, size=5000, dtype=np.int64))
+    np.testing.assert_array_equal(env.game.seeds, [next(expected) for _ in range(16)])
+    actions = (np.ones((16, 1), np.float32), np.ones(16, int)) if env_id == PURSUER_ID else np.ones((16, 1), np.float32)
+    ended = np.zeros(16, dtype=bool)
+    restarts = 0
+    for step in range(300):
+        if step == 150:  # a reset without a seed goes on with the same stream
+            env.reset()
+            np.testing.assert_array_equal(env.game.seeds, [next(expected) for _ in range(16)])
+            ended[:] = False
+        _, _, terminated, truncated, _ = env.step(actions)
+        for lane in np.flatnonzero(ended):
+            assert env.game.seeds[lane] == next(expected)
+            restarts += 1
+        ended = terminated | truncated
+    assert restarts >= 10
+
+
+def test_vector_env_hands_out_new_observations_and_the_scripted_opponent_a_column_major_one():
+    seen = []
+    env = gym.make_vec(PURSUER_ID, num_envs=8, vectorization_mode="vector_entry_point",
+                       evader_policy=lambda obs: seen.append(obs) or np.zeros(8)).unwrapped
+    obs, _ = env.reset(seed=1)
+    kept, evader_at_reset = obs.copy(), env._obs[1].copy()
+    next_obs = env.step((np.zeros((8, 1), np.float32), np.zeros(8, int)))[0]
+    env.step((np.zeros((8, 1), np.float32), np.zeros(8, int)))
+    np.testing.assert_array_equal(obs, kept)  # the next steps did not write over it
+    assert obs.flags.c_contiguous and next_obs.flags.c_contiguous
+    assert all(o.flags.c_contiguous for o in seen)  # a policy of its own gets C-ordered states
+    scripted = gym.make_vec(PURSUER_ID, num_envs=8, vectorization_mode="vector_entry_point").unwrapped
+    scripted.reset(seed=1)
+    assert scripted._obs[1].flags.f_contiguous and scripted._obs[0].flags.c_contiguous
+    np.testing.assert_array_equal(scripted._obs[1], evader_at_reset)  # the same values in another layout

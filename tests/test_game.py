@@ -216,3 +216,53 @@ def test_ended_episodes_can_be_reset_individually_while_the_batch_runs():
     assert g.outcome.tolist() == [RUNNING, RUNNING] and g.step_count.tolist() == [0, 2]
     info = g.step([0, 0], [0, 0], [0, 0])
     assert info.active.all()
+
+
+def test_starts_drawn_together_and_placed_in_slots_equal_a_reset():
+    # what the vector env does (draw many starts at once, place a few) leaves the game as reset() does
+    seeds = np.array([11, 3, 500, 7, 42])
+    starts = PEECGame(1).draw_starts(seeds)
+    placed, reset = PEECGame(8), PEECGame(8)
+    placed.reset(np.arange(8))
+    reset.reset(np.arange(8))
+    placed.start(starts.take(slice(1, 4)), [6, 0, 2])
+    reset.reset(seeds[1:4], [6, 0, 2])
+    for name in PEECGame.STATE_ARRAYS:
+        assert getattr(placed, name).tobytes() == getattr(reset, name).tobytes(), name
+    alone = [PEECGame(1).draw_starts([seed]) for seed in seeds]
+    for name in ("speed_ratio", "shooting_radius", "keys"):
+        np.testing.assert_array_equal(getattr(starts, name), np.concatenate([getattr(s, name) for s in alone]))
+    for name in starts.PLAYER_ARRAYS:
+        np.testing.assert_array_equal(getattr(starts, name), np.concatenate([getattr(s, name) for s in alone], axis=1))
+    pinned = PEECGame(1).draw_starts(seeds, speed_ratio=1.5, evader_state=(10.0, 20.0, 0.5))
+    assert np.all(pinned.speed_ratio == 1.5) and np.all(pinned.x[1] == 10.0)
+    np.testing.assert_array_equal(pinned.x[0], starts.x[0])  # pinning keeps the other draws
+    with pytest.raises(ValueError, match=">= 0"):
+        PEECGame(1).draw_starts([-1])
+
+
+def test_shot_draws_with_the_mixed_counter_table_equal_the_direct_hash():
+    # a game keeps the mixed shot counters of every step; without the table it hashes each draw
+    games = []
+    for table in (True, False):
+        g = pinned_game((300.0, 300.0, 0.0), (340.0, 300.0, 0.0), r_sh=40.0, n=64, seeds=np.arange(64))
+        if not table:
+            g._shot_counters = None
+        games.append(g)
+    rng = np.random.default_rng(0)
+    shots = 0
+    for _ in range(60):
+        steer, query = rng.uniform(-1, 1, (2, 64)), rng.random(64) < 0.5
+        with_table, direct = (g.step(steer[0], steer[1], query) for g in games)
+        np.testing.assert_array_equal(with_table.shot, direct.shot)
+        np.testing.assert_array_equal(with_table.observed, direct.observed)
+        shots += int(direct.shot.sum())
+    assert 0 < shots < 64
+
+
+def test_zero_steering_lanes_beside_turning_lanes_move_straight():
+    # sinc(0) = 1 in a batch where the other lanes turn (no division by zero, no NaN)
+    g = pinned_game((100.0, 200.0, 0.3), (800.0, 800.0, -2.0), n=3)
+    g.step(np.array([0.0, 1.0, -0.0]), np.array([0.5, 0.0, 1.0]), 0)
+    np.testing.assert_allclose(g.x[0, [0, 2]], 100 + V_REF * GameConfig().dt * np.cos(0.3))
+    assert np.all(np.isfinite(g.x)) and g.x[0, 1] != g.x[0, 0]

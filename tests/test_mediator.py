@@ -88,3 +88,53 @@ def test_observations_lie_in_the_declared_bounds():
         m.update(g.step(rng.uniform(-1, 1, 256), rng.uniform(-1, 1, 256), rng.random(256) < 0.05))
         for obs in m.observations():
             assert np.all(obs >= low - 1e-6) and np.all(obs <= high + 1e-6)
+
+
+def _stepped(n=64, features=None, steps=30, seed=0):
+    """A game and its Mediator after ``steps`` random steps with queries (some observations)."""
+    g = PEECGame(n)
+    g.reset(np.arange(n))
+    m = Mediator(g, features)
+    m.reset()
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        m.update(g.step(rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.random(n) < 0.2))
+    return g, m, rng
+
+
+def test_update_with_restarted_slots_equals_update_then_reset():
+    # the vector env restarts ended episodes and records the step's observations in one call
+    results = []
+    for together in (True, False):
+        g, m, rng = _stepped()
+        info = g.step(rng.uniform(-1, 1, 64), rng.uniform(-1, 1, 64), rng.random(64) < 0.3)
+        restarted = np.array([5, 17, 40])
+        g.reset([1000, 1001, 1002], restarted)
+        if together:
+            m.update(info, restarted=restarted)
+        else:
+            m.update(info)
+            m.reset(restarted)
+        results.append((*m.observations(), *m.state_dict().values()))
+    assert info.observed.any()
+    for a, b in zip(*results, strict=True):
+        assert a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("features", [None, {"pursuer": ("bearing", "distance"), "evader": ("opponent_heading",)}])
+def test_observations_are_new_arrays_and_column_major_ones_hold_the_same_values(features):
+    g, m, rng = _stepped(features=features)
+    obs_p, obs_e = m.observations()
+    kept_p, kept_e = obs_p.copy(), obs_e.copy()
+    col_p, col_e = m.observations(column_major=("pursuer", "evader"))
+    assert obs_p.flags.c_contiguous and obs_e.flags.c_contiguous
+    assert col_p.flags.f_contiguous and col_e.flags.f_contiguous
+    np.testing.assert_array_equal(col_p, obs_p)  # another layout of the same values
+    np.testing.assert_array_equal(col_e, obs_e)
+    m.update(g.step(rng.uniform(-1, 1, 64), rng.uniform(-1, 1, 64), np.ones(64, bool)))
+    after_p, _ = m.observations(column_major=("pursuer",))
+    # what was handed out before is not written over by later calls
+    np.testing.assert_array_equal(obs_p, kept_p)
+    np.testing.assert_array_equal(obs_e, kept_e)
+    np.testing.assert_array_equal(col_p, kept_p)
+    assert not np.array_equal(after_p, kept_p)

@@ -13,7 +13,12 @@ from peecctl.core.agents.reference import (
     reference_pursuer_names,
     reference_role,
 )
-from peecctl.core.agents.scripted import RandomSteeringEvader, ScriptedPursuer, steer_towards
+from peecctl.core.agents.scripted import (
+    RandomSteeringEvader,
+    ScriptedEvader,
+    ScriptedPursuer,
+    steer_towards,
+)
 from peecctl.core.config import PEECConfig
 from peecctl.core.errors import UsageError
 from peecctl.core.game import PEECGame
@@ -150,3 +155,22 @@ def test_names_roles_labels_and_ks():
             parse_ks(bad)
     with pytest.raises(UsageError, match="unknown reference player"):
         reference_player("chaser")
+
+
+
+def test_scripted_players_act_the_same_on_column_major_states():
+    # the vector views hand the scripted opponents column-major states (column_major = True)
+    g = PEECGame(300)
+    g.reset(np.arange(300))
+    m = Mediator(g)
+    m.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        m.update(g.step(rng.uniform(-1, 1, 300), rng.uniform(-1, 1, 300), rng.random(300) < 0.1))
+    (obs_p, obs_e), (col_p, col_e) = m.observations(), m.observations(column_major=("pursuer", "evader"))
+    assert ScriptedPursuer.column_major and ScriptedEvader.column_major
+    steer_rows, query_rows = ScriptedPursuer(7)(obs_p)
+    steer_columns, query_columns = ScriptedPursuer(7)(col_p)
+    assert steer_rows.tobytes() == steer_columns.tobytes() and query_rows.tobytes() == query_columns.tobytes()
+    assert ScriptedEvader()(obs_e).tobytes() == ScriptedEvader()(col_e).tobytes()
+    assert 0 < query_rows.sum() < 300
