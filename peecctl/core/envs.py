@@ -24,7 +24,11 @@ episode seed taken from the env's ``np_random``, so Gymnasium's determinism chec
 
 The vector forms (``gymnasium.make_vec(id, num_envs=B)``) step B episodes in one game call and
 autoreset in Gymnasium's default ``NEXT_STEP`` mode; there the other player's policy is called
-once per step on the whole batch (B, 18) and returns (B,) steering (and (B,) queries).
+once per step on the whole batch (B, 18) and returns (B,) steering (and (B,) queries). A policy
+with ``column_major = True`` (the scripted defaults) gets its states column-major, the same
+values. Episode seeds are drawn from ``np_random`` ahead, SEED_BLOCK at a time with their
+starts, so that restarting the few episodes that end each step is cheap; each episode gets
+the seed it would get drawn alone. Speed: docs/performance.md.
 """
 
 from __future__ import annotations
