@@ -1,6 +1,7 @@
 """Game steps per second of the Gymnasium vector views (default scripted opponent) and of the game alone.
 
     taskset -c 1 python benchmarks/vector_env_throughput.py [--seconds 1] [--repeats 5] [--json]
+        [--forms game,pursuer,evader,mediator]
     taskset -c 1 python benchmarks/vector_env_throughput.py --profile pursuer --batch 4096
 
 Rows (the median of ``--repeats`` timings of ``--seconds`` each, one core: BLAS/OpenMP threads

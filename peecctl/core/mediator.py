@@ -25,6 +25,14 @@ from peecctl.core.game import EVADER, PURSUER, PEECGame, StepInfo
 __all__ = ["FIELD", "OBSERVATION_DIM", "OBSERVATION_FIELDS", "SIGMA_MAX", "Mediator", "OpponentEstimate",
            "observation_bounds"]
 
+_OWN_X, _OWN_Y, _OWN_COS, _OWN_SIN = (FIELD[name] for name in ("own_x", "own_y", "own_cos_psi", "own_sin_psi"))
+_OPPONENT_X, _OPPONENT_Y, _OPPONENT_COS, _OPPONENT_SIN = (
+    FIELD[name] for name in ("opponent_x", "opponent_y", "opponent_cos_psi", "opponent_sin_psi"))
+_ELAPSED, _TIME, _OBSERVED_NOW = FIELD["elapsed"], FIELD["time"], FIELD["observed_now"]
+_ESTIMATE_X, _ESTIMATE_Y, _SIGMA = FIELD["estimate_x"], FIELD["estimate_y"], FIELD["sigma"]
+_PURSUER_SPEED, _EVADER_SPEED = FIELD["pursuer_speed"], FIELD["evader_speed"]
+_CAPTURE_RADIUS, _SHOOTING_RADIUS = FIELD["capture_radius"], FIELD["shooting_radius"]
+
 
 @dataclass
 class OpponentEstimate:
@@ -213,11 +221,3 @@ class Mediator:
             return np.concatenate([rows.T, derived], axis=1)
         return rows.copy().T if column_major else rows.T.copy()
 
-
-_OWN_X, _OWN_Y, _OWN_COS, _OWN_SIN = (FIELD[name] for name in ("own_x", "own_y", "own_cos_psi", "own_sin_psi"))
-_OPPONENT_X, _OPPONENT_Y, _OPPONENT_COS, _OPPONENT_SIN = (
-    FIELD[name] for name in ("opponent_x", "opponent_y", "opponent_cos_psi", "opponent_sin_psi"))
-_ELAPSED, _TIME, _OBSERVED_NOW = FIELD["elapsed"], FIELD["time"], FIELD["observed_now"]
-_ESTIMATE_X, _ESTIMATE_Y, _SIGMA = FIELD["estimate_x"], FIELD["estimate_y"], FIELD["sigma"]
-_PURSUER_SPEED, _EVADER_SPEED = FIELD["pursuer_speed"], FIELD["evader_speed"]
-_CAPTURE_RADIUS, _SHOOTING_RADIUS = FIELD["capture_radius"], FIELD["shooting_radius"]
