@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from peecctl.core.agents.reference import reference_steering
 from peecctl.core.config import PEECConfig, load_config
@@ -153,3 +154,101 @@ def test_a_uniform_warm_up_is_uniform(tiny_config):
     guide = reference_steering("evader", PEECConfig().game)(replay.obs[: replay.stored_steps][
         replay.valid[: replay.stored_steps]])
     assert np.corrcoef(actions, guide)[0, 1] < 0.2
+
+
+# -- whom the learners meet (training.opponents) and the speed-ratio curriculum -----------------
+
+OPPONENTS = ["training.opponents.reference_episodes=8", "training.opponents.reference_fraction=0.25",
+             "training.opponents.past_fraction=0.5", "training.opponents.past_pool=2",
+             "training.opponents.reference_pursuer=scripted-k20", "training.opponents.reference_evader=flee"]
+
+
+def test_lane_modes_follow_the_phase_and_the_fractions():
+    from peecctl.core.opponents import (
+        CO_TRAINED,
+        VS_PAST_EVADER,
+        VS_PAST_PURSUER,
+        VS_REFERENCE_EVADER,
+        VS_REFERENCE_PURSUER,
+        lane_modes,
+    )
+
+    config = load_config(None, OPPONENTS)
+    early = lane_modes(8, config, episodes_started=3, have_past=True)
+    assert early.tolist() == [VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER] * 4
+    later = lane_modes(8, config, episodes_started=8, have_past=True)
+    assert later.tolist() == [VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER, VS_PAST_EVADER, VS_PAST_PURSUER,
+                              VS_PAST_EVADER, VS_PAST_PURSUER, CO_TRAINED, CO_TRAINED]
+    assert lane_modes(8, config, 8, have_past=False).tolist()[2:] == [CO_TRAINED] * 6
+    assert (lane_modes(8, PEECConfig(), 0, True) == CO_TRAINED).all()
+
+
+def test_a_learner_learns_only_in_the_lanes_it_plays(tiny_config):
+    config = tiny_config("training.opponents.reference_episodes=1000", episodes=40)
+    trainer = CoTraining(config)
+    for _ in range(50):
+        trainer.step()
+    # every lane meets a reference player: even lanes the learned pursuer, odd lanes the learned evader
+    for role, parity in (("pursuer", 0), ("evader", 1)):
+        replay = trainer.players[role].replay
+        valid = replay.valid[: replay.stored_steps]
+        lanes = np.flatnonzero(valid.any(axis=0))
+        assert len(lanes) and (lanes % 2 == parity).all()
+    assert trainer.opponents.episodes[2] > 0 and trainer.opponents.episodes[0] == 0
+
+
+def test_past_opponents_are_the_recorded_checkpoints(tiny_config):
+    from peecctl.core.serialization import unpack
+    from peecctl.core.training import MemorySink
+
+    config = tiny_config(*OPPONENTS, episodes=40)
+    trainer = CoTraining(config)
+    sink = MemorySink()
+    trainer.run(sink)
+    rows = {r["key"]: r["value"] for r in sink.rows if r["episode"] == trainer.episodes_done}
+    assert rows["opponents/vs-past-evader_episodes"] > 0 and rows["opponents/co-trained_episodes"] > 0
+    assert rows["opponents/vs-reference-pursuer_episodes"] >= 4
+    for role in ("pursuer", "evader"):
+        step = int(rows[f"opponents/past_{role}_checkpoint"])
+        recorded = {int(name.split('-')[1]) for name in sink.checkpoints if name.startswith('step-')}
+        assert step in recorded
+        stored = unpack(sink.checkpoints[f"step-{step}"])["players"][role]
+        live = trainer.opponents.past[role].policy_state_dict()
+        for module, nets in live.items():
+            for net, weights in nets.items():
+                for key, value in weights.items():
+                    assert torch.equal(value, stored[module][net][key]), (role, module, net, key)
+
+
+def test_exact_resume_with_every_recipe_field_set(tiny_config):
+    from peecctl.core.training import MemorySink
+    from tests.training_checks import assert_same_parameters, comparable, interrupted_run, resume
+
+    fields = [*OPPONENTS, "training.curriculum_episodes=20", "training.curriculum_speed_ratio=1.5",
+              "agents.pursuer.features=bearing,distance,shot_probability", "agents.evader.features=bearing,distance",
+              "agents.pursuer.ppo.initial_query_probability=0.05", "agents.pursuer.td3.warmup=reference",
+              "agents.evader.td3.warmup=reference"]
+    config = tiny_config(*fields, episodes=40)
+    whole = MemorySink()
+    uninterrupted = CoTraining(config)
+    uninterrupted.run(whole)
+    first, parts = interrupted_run(config, steps=450)
+    assert 16 <= first.episodes_done < 40
+    resumed = resume(first, parts, config)
+    assert comparable(parts.rows) == comparable(whole.rows)
+    assert_same_parameters(uninterrupted.pursuer.navigation.actor, resumed.pursuer.navigation.actor)
+    assert_same_parameters(uninterrupted.opponents.past["evader"].navigation.actor,
+                           resumed.opponents.past["evader"].navigation.actor)
+
+
+def test_the_speed_ratio_curriculum_widens_rho_over_the_episodes(tiny_config):
+    config = tiny_config("training.curriculum_episodes=64", "training.curriculum_speed_ratio=1.0",
+                         "training.parallel_episodes=64", episodes=128)
+    trainer = CoTraining(config)
+    first = trainer.game.speed_ratio.copy()  # episodes 0..63: upper bound 1.0 -> 2.5
+    assert first.max() <= 1.0 + 3.0 * 63 / 64 and first.min() >= 0.1
+    high = 1.0 + 3.0 * np.arange(64) / 64
+    assert (first <= high + 1e-12).all()
+    plain = CoTraining(tiny_config("training.parallel_episodes=64", episodes=128)).game.speed_ratio
+    # the same uniform draw per episode, scaled to the narrower range
+    np.testing.assert_allclose((first - 0.1) / (high - 0.1), (plain - 0.1) / 3.9, rtol=1e-9)

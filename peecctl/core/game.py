@@ -244,11 +244,14 @@ class PEECGame:
         shooting_radius=None,
         pursuer_state=None,
         evader_state=None,
+        speed_ratio_range=None,
     ) -> None:
         """Start new episodes in the slots ``indices`` (default: all) from their ``seeds``.
 
         ``speed_ratio``, ``shooting_radius`` (scalars or one value per slot) and
         ``pursuer_state`` / ``evader_state`` ((3,) or (k, 3): x, y, psi) pin a scenario.
+        ``speed_ratio_range`` ``(low, high)`` (scalars or one per slot) draws rho from that range
+        instead of ``game.speed_ratio``, with the episode's own draw (a curriculum).
         """
         cfg = self.config
         idx = np.arange(self.num_episodes) if indices is None else np.atleast_1d(np.asarray(indices, dtype=np.int64))
@@ -258,7 +261,8 @@ class PEECGame:
             raise ValueError("episode seeds must be >= 0")
         keys = episode_keys(seeds)
         params = episode_uniforms(keys[:, None], np.array([_DRAW_SPEED_RATIO, _DRAW_SHOOTING_RADIUS])[None, :])
-        rho = _scale(params[:, 0], *cfg.speed_ratio) if speed_ratio is None else speed_ratio
+        rho_range = cfg.speed_ratio if speed_ratio_range is None else speed_ratio_range
+        rho = _scale(params[:, 0], *rho_range) if speed_ratio is None else speed_ratio
         r_sh = _scale(params[:, 1], *cfg.shooting_radius) if shooting_radius is None else shooting_radius
         start = self._draw_starts(keys, pursuer_state, evader_state)  # (k, 6)
         psi = wrap_angle(start[:, [2, 5]].T)

@@ -14,6 +14,11 @@ The loop, one step of all B lanes at a time (:meth:`CoTraining.step`):
    warm-up, a PPO update whenever its rollout is full, an opponent-model update whenever its
    sequence buffer is full.
 
+Whom the learners meet is ``training.opponents`` (:mod:`peecctl.core.opponents`): by default
+each other in every lane (the paper); else some lanes pair a learner with a reference player
+or a past checkpoint of its opponent, and a learner learns only from the lanes it plays in.
+``training.curriculum_episodes`` widens rho's range over the first episodes.
+
 Every ``training.validate_every`` finished episodes (and at the end) the current policies
 play the ``training.validation_episodes`` fixed validation episodes deterministically, on a
 memory of their own; the validation metrics, the means of the losses and of the training
@@ -43,6 +48,7 @@ from peecctl.core.game import CAPTURE, SHOT, TIMEOUT, PEECGame
 from peecctl.core.mediator import Mediator
 from peecctl.core.methods import build_players
 from peecctl.core.metrics import compute_metrics
+from peecctl.core.opponents import Opponents, uses_others
 from peecctl.core.rollout import play_episodes, step_players
 from peecctl.core.seeding import TRAINING, VALIDATION, episode_seeds
 from peecctl.core.shaping import distance_shaping
@@ -112,6 +118,10 @@ class CoTraining:
         self.players = build_players(config, self.device, tc.seed, lanes)
         for player in self.players.values():
             player.explore = True
+        # whom the learners meet in each lane (training.opponents); the paper: each other, everywhere
+        self.opponents = Opponents(config, self.players, lanes, seed=tc.seed, device=self.device) if uses_others(
+            config) else None
+        self.acting = self.players if self.opponents is None else self.opponents.players
         self.game = PEECGame(lanes, config.game, config.rewards)
         self.shaping = any(agent.distance_shaping > 0 for agent in (config.agents.pursuer, config.agents.evader))
         self.mediator = Mediator(self.game, features={role: p.features for role, p in self.players.items()})
@@ -151,17 +161,29 @@ class CoTraining:
         lanes = lanes[: max(0, self.config.training.episodes - self.episodes_started)]
         if len(lanes):
             seeds = episode_seeds(self.config.training.seed, len(lanes), TRAINING, start=self.episodes_started)
-            self.game.reset(seeds, lanes)
+            self.game.reset(seeds, lanes, speed_ratio_range=self._speed_ratio_range(len(lanes)))
             self.mediator.reset(lanes)
+            if self.opponents is not None:
+                self.opponents.start(lanes, self.episodes_started)
             mask = np.zeros(self.lanes, dtype=bool)
             mask[lanes] = True
-            for player in self.players.values():
+            for player in self.acting.values():
                 player.reset_lanes(mask)
             self.episode_starts |= mask
             self.payoff[:, lanes] = 0.0
             self.queries[lanes] = 0
             self.episodes_started += len(lanes)
         return lanes
+
+    def _speed_ratio_range(self, count: int):
+        """(low, high (count,)) of rho for the next ``count`` episodes under the speed-ratio curriculum
+        (``training.curriculum_episodes``), or None: the game's range."""
+        tc, (low, high) = self.config.training, self.config.game.speed_ratio
+        if tc.curriculum_episodes == 0:
+            return None
+        start = min(max(tc.curriculum_speed_ratio, low), high)
+        progress = np.minimum(1.0, (self.episodes_started + np.arange(count)) / tc.curriculum_episodes)
+        return low, start + (high - start) * progress
 
     # -- one step ---------------------------------------------------------------------------------
 
@@ -179,18 +201,23 @@ class CoTraining:
         obs_p, obs_e = self.obs
         starts = self.episode_starts.copy()
         d_before = self.game.distance() if self.shaping else None  # for the distance shaping only
-        step = step_players(self.game, self.mediator, self.pursuer, self.evader, obs_p, obs_e, deterministic=False)
+        step = step_players(self.game, self.mediator, self.acting["pursuer"], self.acting["evader"], obs_p, obs_e,
+                            deterministic=False)
         toc = time.perf_counter()
         self.phase_seconds["acting"] += toc - tic
         info = step.info
         valid = info.active
-        self.pursuer.record_opponent(self.game.evader_xy, info.observed, valid)
-        self.evader.record_opponent(self.game.pursuer_xy, info.observed, valid)
-        done_flags = (info.terminated, info.truncated, starts, valid)
+        # a learner learns from the lanes it plays in (all of them unless training.opponents says otherwise)
+        valid_p = valid if self.opponents is None else valid & self.opponents.learns("pursuer")
+        valid_e = valid if self.opponents is None else valid & self.opponents.learns("evader")
+        self.pursuer.record_opponent(self.game.evader_xy, info.observed, valid_p)
+        self.evader.record_opponent(self.game.pursuer_xy, info.observed, valid_e)
         reward_p = self._learner_reward("pursuer", info.reward_pursuer, d_before, info)
         reward_e = self._learner_reward("evader", info.reward_evader, d_before, info)
-        self.pursuer.observe(obs_p, step.steer_pursuer, step.query, reward_p, step.next_obs_pursuer, *done_flags)
-        self.evader.observe(obs_e, step.steer_evader, None, reward_e, step.next_obs_evader, *done_flags)
+        self.pursuer.observe(obs_p, step.steer_pursuer, step.query, reward_p, step.next_obs_pursuer,
+                             info.terminated, info.truncated, starts, valid_p)
+        self.evader.observe(obs_e, step.steer_evader, None, reward_e, step.next_obs_evader,
+                            info.terminated, info.truncated, starts, valid_e)
 
         self.transitions += int(valid.sum())
         self.payoff[0] += info.reward_pursuer
@@ -265,6 +292,9 @@ class CoTraining:
         if self.train_seconds > 0:
             rows.append({"key": "speed/episodes_per_s", "step": step, "episode": episode,
                          "value": episode / self.train_seconds})
+        if self.opponents is not None:  # this validation's checkpoint joins the pool of past opponents first
+            self.opponents.add_checkpoint(episode, self.policy_state_dict())
+            rows += self.opponents.metric_rows(step, episode)
         # where the wall time went so far (cumulative seconds); not part of the learning state
         timings = {f"time/{k}_s": v for k, v in self.phase_seconds.items()}
         for role, player in self.players.items():
@@ -322,6 +352,7 @@ class CoTraining:
             "lanes": {"payoff": self.payoff.copy(), "queries": self.queries.copy(),
                       "episode_starts": self.episode_starts.copy(), "obs_pursuer": self.obs[0].copy(),
                       "obs_evader": self.obs[1].copy()},
+            "opponents": None if self.opponents is None else self.opponents.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -342,4 +373,6 @@ class CoTraining:
         self.payoff, self.queries = np.array(lanes["payoff"]), np.array(lanes["queries"])
         self.episode_starts = np.array(lanes["episode_starts"])
         self.obs = (np.array(lanes["obs_pursuer"]), np.array(lanes["obs_evader"]))
+        if self.opponents is not None:
+            self.opponents.load_state_dict(state["opponents"])
 

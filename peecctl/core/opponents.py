@@ -1,0 +1,209 @@
+"""Whom each learner meets during co-training, lane by lane (``training.opponents``, docs/learning.md).
+
+The paper co-trains from the start: in every lane the learned pursuer plays the learned
+evader. ``training.opponents`` lets some lanes pair a learner with another opponent instead,
+assigned at each episode start from the lane's index, so the assignment is deterministic:
+
+| mode | pursuer | evader | who learns |
+|---|---|---|---|
+| ``co-trained`` | learned | learned | both |
+| ``vs-reference-evader`` | learned | ``opponents.reference_evader`` | the pursuer |
+| ``vs-reference-pursuer`` | ``opponents.reference_pursuer`` | learned | the evader |
+| ``vs-past-evader`` | learned | a past checkpoint of the evader | the pursuer |
+| ``vs-past-pursuer`` | a past checkpoint of the pursuer | learned | the evader |
+
+- For the first ``reference_episodes`` training episodes every lane meets a reference
+  player, the even lanes one mode, the odd lanes the other.
+- Afterwards the first ``reference_fraction`` of the lanes alternate between the two
+  reference modes, the next ``past_fraction`` between the two past modes (once a validation
+  checkpoint exists), and the rest co-train.
+- The past opponents are the acting networks of the last ``past_pool`` validation
+  checkpoints (exactly what the run stores as its "checkpoint" artifacts), one per role
+  at a time, redrawn after every validation.
+
+:class:`LaneMix` is the rollout Player that plays one role: the learner on every lane (its
+memory advances on all of them), the other opponents on theirs; the actions and opponent
+estimates of each lane are its player's. Lanes in which a learner does not play are invalid
+for its replay, rollout and opponent model.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from peecctl.core.agents.reference import reference_player
+from peecctl.core.config import PEECConfig
+from peecctl.core.mediator import OpponentEstimate
+
+CO_TRAINED, VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER, VS_PAST_EVADER, VS_PAST_PURSUER = range(5)
+MODE_NAMES = ("co-trained", "vs-reference-evader", "vs-reference-pursuer", "vs-past-evader", "vs-past-pursuer")
+#: The modes in which each role's learner plays (and learns).
+LEARNS = {"pursuer": (CO_TRAINED, VS_REFERENCE_EVADER, VS_PAST_EVADER),
+          "evader": (CO_TRAINED, VS_REFERENCE_PURSUER, VS_PAST_PURSUER)}
+#: role -> the mode in which a reference / past player takes that role.
+REFERENCE_MODE = {"pursuer": VS_REFERENCE_PURSUER, "evader": VS_REFERENCE_EVADER}
+PAST_MODE = {"pursuer": VS_PAST_PURSUER, "evader": VS_PAST_EVADER}
+
+
+def uses_others(config: PEECConfig) -> bool:
+    """True when some lane meets an opponent other than the co-trained one."""
+    o = config.training.opponents
+    return o.reference_episodes > 0 or o.reference_fraction > 0 or o.past_fraction > 0
+
+
+def lane_modes(lanes: int, config: PEECConfig, episodes_started: int, have_past: bool) -> np.ndarray:
+    """The mode (B,) of an episode starting now in each lane (see the module docstring)."""
+    o = config.training.opponents
+    modes = np.full(lanes, CO_TRAINED, dtype=np.int64)
+    index = np.arange(lanes)
+    if episodes_started < o.reference_episodes:
+        return np.where(index % 2 == 0, VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER)
+    n_reference = int(round(o.reference_fraction * lanes))
+    n_past = int(round(o.past_fraction * lanes)) if have_past else 0
+    reference = index < n_reference
+    past = (index >= n_reference) & (index < n_reference + n_past)
+    modes[reference] = np.where(index[reference] % 2 == 0, VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER)
+    modes[past] = np.where((index[past] - n_reference) % 2 == 0, VS_PAST_EVADER, VS_PAST_PURSUER)
+    return modes
+
+
+class LaneMix:
+    """One role of the game, played per lane by the learner or by another opponent (a rollout Player).
+
+    ``learner``: the role's learning player; ``others``: mode -> the player that takes the role
+    in lanes of that mode. :attr:`modes` (B,) is set by the training loop at episode starts.
+    """
+
+    def __init__(self, role: str, learner, others: dict[int, object], lanes: int):
+        self.role, self.learner, self.others = role, learner, others
+        self.features = learner.features
+        self.modes = np.full(lanes, CO_TRAINED, dtype=np.int64)
+
+    def _players(self):
+        return [self.learner, *self.others.values()]
+
+    def begin(self, lanes: int) -> None:
+        for player in self._players():
+            player.begin(lanes)
+
+    def reset_lanes(self, mask) -> None:
+        for player in self._players():
+            player.reset_lanes(mask)
+
+    def keep_lanes(self, lanes) -> None:  # pragma: no cover - training never shrinks its batch
+        raise NotImplementedError("a training LaneMix keeps every lane")
+
+    def estimate(self, inputs: dict) -> OpponentEstimate | None:
+        own = self.learner.estimate(inputs)
+        if not any(np.any(self.modes == mode) for mode in self.others):
+            return own
+        fallback = OpponentEstimate(inputs["last_observed"][:, :2], np.zeros(len(self.modes)))  # no opponent model
+        own = own or fallback
+        position, sigma = np.array(own.position, dtype=float), np.array(own.sigma, dtype=float)
+        for mode, player in self.others.items():
+            theirs = player.estimate(inputs) or fallback
+            lanes = self.modes == mode
+            position[lanes], sigma[lanes] = np.asarray(theirs.position)[lanes], np.asarray(theirs.sigma)[lanes]
+        return OpponentEstimate(position, sigma)
+
+    def act(self, obs: np.ndarray, deterministic: bool):
+        out = self.learner.act(obs, deterministic)
+        for mode, player in self.others.items():
+            lanes = self.modes == mode
+            if not lanes.any():
+                continue
+            theirs = player.act(obs, True)
+            if self.role == "pursuer":
+                out = (np.where(lanes, theirs[0], out[0]), np.where(lanes, theirs[1], out[1]).astype(np.int64))
+            else:
+                out = np.where(lanes, theirs, out).astype(np.float32)
+        return out
+
+
+class Opponents:
+    """The lane modes, the reference players and the pool of past checkpoints of one training run."""
+
+    def __init__(self, config: PEECConfig, learners: dict, lanes: int, seed: int, device="cpu"):
+        from peecctl.core.methods import build_players
+
+        o = config.training.opponents
+        self.config, self.lanes = config, lanes
+        self.modes = np.full(lanes, CO_TRAINED, dtype=np.int64)
+        self.rng = np.random.default_rng(seed)
+        self.pool: dict[str, list[tuple[int, dict]]] = {"pursuer": [], "evader": []}  # (episode, policy state)
+        self.active: dict[str, int | None] = {"pursuer": None, "evader": None}
+        self.past = None
+        if o.past_fraction > 0:
+            self.past = build_players(config, device, seed=0, lanes=lanes, learning=False)
+        references = {"pursuer": reference_player(o.reference_pursuer, config.game),
+                      "evader": reference_player(o.reference_evader, config.game)}
+        self.players = {}
+        for role, learner in learners.items():
+            others = {REFERENCE_MODE[role]: references[role]}
+            if self.past is not None:
+                others[PAST_MODE[role]] = self.past[role]
+            self.players[role] = LaneMix(role, learner, others, lanes)
+        self.episodes = np.zeros(len(MODE_NAMES), dtype=np.int64)  # episodes started per mode, all run
+
+    def learns(self, role: str) -> np.ndarray:
+        """(B,) bool: the lanes in which ``role``'s learner plays."""
+        return np.isin(self.modes, LEARNS[role])
+
+    def start(self, lanes: np.ndarray, episodes_started: int) -> None:
+        """Assign the modes of episodes starting in ``lanes`` (indices)."""
+        have_past = all(self.active[role] is not None for role in self.pool)
+        fresh = lane_modes(self.lanes, self.config, episodes_started, have_past)
+        self.modes[lanes] = fresh[lanes]
+        np.add.at(self.episodes, fresh[lanes], 1)
+        for player in self.players.values():
+            player.modes = self.modes
+
+    def add_checkpoint(self, episode: int, policy_state: dict) -> None:
+        """A validation checkpoint joins the pool; each role's past opponent is redrawn from it."""
+        if self.past is None:
+            return
+        size = self.config.training.opponents.past_pool
+        for role in self.pool:
+            self.pool[role] = (self.pool[role] + [(episode, copy.deepcopy(policy_state["players"][role]))])[-size:]
+            chosen = int(self.rng.integers(len(self.pool[role])))
+            self.active[role], state = self.pool[role][chosen]
+            self.past[role].load_policy_state_dict(state)
+            self.past[role].begin(self.lanes)
+
+    def metric_rows(self, step: int, episode: int) -> list[dict]:
+        """Whom the learners met so far (episodes per mode) and the past checkpoints they meet now."""
+        rows = [{"key": f"opponents/{name}_episodes", "step": step, "episode": episode, "value": float(n)}
+                for name, n in zip(MODE_NAMES, self.episodes, strict=True)]
+        rows += [{"key": f"opponents/past_{role}_checkpoint", "step": step, "episode": episode, "value": float(ep)}
+                 for role, ep in self.active.items() if ep is not None]
+        return rows
+
+    # -- checkpoints --------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        past_memory = None if self.past is None else {
+            role: {name: m.acting_state() for name, m in player.modules.items()} | {"starts": player.starts.copy()}
+            for role, player in self.past.items()}
+        return {"modes": self.modes.copy(), "rng": copy.deepcopy(self.rng.bit_generator.state),
+                "pool": copy.deepcopy(self.pool), "active": dict(self.active), "episodes": self.episodes.copy(),
+                "past_memory": past_memory}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.modes = np.array(state["modes"])
+        self.rng.bit_generator.state = state["rng"]
+        self.pool = copy.deepcopy(state["pool"])
+        self.active = dict(state["active"])
+        self.episodes = np.array(state["episodes"])
+        for player in self.players.values():
+            player.modes = self.modes
+        if self.past is not None:
+            for role, player in self.past.items():
+                for episode, policy in self.pool[role]:
+                    if episode == self.active[role]:
+                        player.load_policy_state_dict(policy)
+                memory = state["past_memory"][role]
+                for name, module in player.modules.items():
+                    module.restore_acting_state(memory[name])
+                player.starts = np.array(memory["starts"])
