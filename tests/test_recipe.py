@@ -26,23 +26,26 @@ def _obs(x, y, psi, est_x, est_y, r_sh_m=50.0, opp_psi=0.0):
     return obs
 
 
-ALL = ("bearing", "distance", "shot_probability", "opponent_heading")
+ALL = ("bearing", "distance", "shot_probability", "opponent_heading", "wall_ahead")
 
 
 def test_derived_features_match_hand_values():
     # heading east, the estimate 100 m to the north: bearing +90 deg (on the left), r_sh 50 m, opponent heading west
     f = derived_features(_obs(0.5, 0.5, 0.0, 0.5, 0.6, r_sh_m=50.0, opp_psi=np.pi), ALL, GAME)[0]
-    np.testing.assert_allclose(f, [0.0, 1.0, 0.1, 0.25, -1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(f, [0.0, 1.0, 0.1, 0.25, -1.0, 0.0, 0.5], atol=1e-6)  # 500 m to the east edge
     # heading north, the estimate 300 m to the east: bearing -90 deg (on the right), 2^(-300/100)
     f = derived_features(_obs(0.2, 0.2, np.pi / 2, 0.5, 0.2, r_sh_m=100.0, opp_psi=np.pi / 2), ALL, GAME)[0]
-    np.testing.assert_allclose(f, [0.0, -1.0, 0.3, 0.125, 1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(f, [0.0, -1.0, 0.3, 0.125, 1.0, 0.0, 0.8], atol=1e-6)  # 800 m to the north edge
+    # heading north-east from (100 m, 100 m): the ray leaves through the corner, 900 sqrt 2 m away
+    wall = derived_features(_obs(0.1, 0.1, np.pi / 4, 0.5, 0.5), ["wall_ahead"], GAME)[0, 0]
+    assert wall == pytest.approx(0.9 * np.sqrt(2), rel=1e-6)
     # dead ahead; the estimate on the player itself gives bearing (1, 0)
     np.testing.assert_allclose(derived_features(_obs(0.1, 0.1, np.pi / 4, 0.4, 0.4), ["bearing"], GAME)[0], [1, 0],
                                atol=1e-6)
     np.testing.assert_allclose(derived_features(_obs(0.1, 0.1, 1.0, 0.1, 0.1), ["bearing", "distance"], GAME)[0],
                                [1, 0, 0], atol=1e-7)
     assert feature_columns(["distance", "bearing"]) == ("bearing_cos", "bearing_sin", "distance")  # fixed order
-    assert observation_dim(ALL) == OBSERVATION_DIM + 6
+    assert observation_dim(ALL) == OBSERVATION_DIM + 7
 
 
 def test_the_mediator_appends_each_players_features_computed_from_its_other_fields_only():

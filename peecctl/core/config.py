@@ -32,7 +32,7 @@ Range = tuple[float, float]
 Names = tuple[str, ...]  # a list of names, each one of the field's choices (TOML array or "a,b")
 
 #: The derived features a player's internal state may carry (SPEC section 3; peecctl/core/features.py).
-DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading")
+DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading", "wall_ahead")
 #: The reference evaders a learner may train against (SPEC 4b; peecctl/core/agents/reference.py).
 TRAINING_REFERENCE_EVADERS = ("flee", "random-steering")
 
@@ -232,7 +232,8 @@ class AgentConfig:
         "derived features appended to this player's internal state, functions of its other fields only "
         "(SPEC section 3; docs/learning.md): bearing (cos, sin of the estimate in the player's frame), distance "
         "(to the estimate / W), shot_probability (2^(-d/r_sh) at that distance), opponent_heading (cos, sin of the "
-        "last observed opponent heading relative to the player's); [] for none",
+        "last observed opponent heading relative to the player's), wall_ahead (distance to the map edge along the "
+        "heading / W); [] for none",
         choices=DERIVED_FEATURE_NAMES,
     )
     hidden_dim: int = _field(256, "hidden width of every network", ge=1)

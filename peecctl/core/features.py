@@ -11,6 +11,7 @@ row and the map size only, so a feature never carries information the player doe
 | ``distance`` | 1 | the distance to the estimate / W |
 | ``shot_probability`` | 1 | 2^(-d / r_sh) with d the distance to the estimate: the chance that a query now is shot, were the estimate right |
 | ``opponent_heading`` | 2 | cos, sin of the opponent's last observed heading relative to the player's heading |
+| ``wall_ahead`` | 1 | the distance to the map's edge straight ahead along the player's heading / W (at most sqrt 2) |
 """
 
 from __future__ import annotations
@@ -28,11 +29,12 @@ DERIVED_FEATURES: dict[str, tuple[str, ...]] = {
     "distance": ("distance",),
     "shot_probability": ("shot_probability",),
     "opponent_heading": ("opponent_heading_cos", "opponent_heading_sin"),
+    "wall_ahead": ("wall_ahead",),
 }
 #: Lower and upper bound of each column (for a Gymnasium Box).
 COLUMN_BOUNDS = {"bearing_cos": (-1.0, 1.0), "bearing_sin": (-1.0, 1.0), "distance": (0.0, 2.0),
                  "shot_probability": (0.0, 1.0), "opponent_heading_cos": (-1.0, 1.0),
-                 "opponent_heading_sin": (-1.0, 1.0)}
+                 "opponent_heading_sin": (-1.0, 1.0), "wall_ahead": (0.0, float(np.sqrt(2.0)))}
 
 
 def ordered(features: Sequence[str]) -> tuple[str, ...]:
@@ -79,8 +81,20 @@ def derived_features(obs: np.ndarray, features: Sequence[str], game: GameConfig)
             os_ = obs[:, FIELD["opponent_sin_psi"]].astype(np.float64)
             out[:, column] = oc * cos_psi + os_ * sin_psi       # cos(psi_o - psi)
             out[:, column + 1] = os_ * cos_psi - oc * sin_psi   # sin(psi_o - psi)
+        elif name == "wall_ahead":
+            out[:, column] = _wall_ahead(obs, cos_psi, sin_psi, width, height) / width
         column += len(DERIVED_FEATURES[name])
     return out
+
+
+def _wall_ahead(obs: np.ndarray, cos_psi: np.ndarray, sin_psi: np.ndarray, width: float, height: float) -> np.ndarray:
+    """Metres from the player to the map's edge along its heading (a ray from (x, y) in direction psi)."""
+    x = obs[:, FIELD["own_x"]].astype(np.float64) * width
+    y = obs[:, FIELD["own_y"]].astype(np.float64) * height
+    with np.errstate(divide="ignore", invalid="ignore"):
+        along_x = np.where(cos_psi > 0, (width - x) / cos_psi, np.where(cos_psi < 0, -x / cos_psi, np.inf))
+        along_y = np.where(sin_psi > 0, (height - y) / sin_psi, np.where(sin_psi < 0, -y / sin_psi, np.inf))
+    return np.clip(np.minimum(along_x, along_y), 0.0, np.sqrt(2.0) * width)
 
 
 def feature_bounds(features: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
