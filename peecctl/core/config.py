@@ -307,6 +307,11 @@ class TrainingConfig:
     parallel_episodes: int = _field(256, "training episodes played at once (lanes of the batched game); the TD3 and PPO schedules in docs/learners.md assume 256", ge=1)
     max_loss: float = _field(1e6, "a loss above this (or NaN) stops the run as FAILED, naming the network", gt=0)
     torch_threads: int = _field(0, "torch CPU threads (0: this job's share of the cores beside the other peecctl jobs of the host, all of them when alone; docs/performance.md)", ge=0)
+    parallel_updates: bool = _field(
+        True,
+        "on a CPU job with 2 or more torch threads, run the pursuer's and the evader's updates at once in two threads, "
+        "each with half the torch threads (their learners share nothing; docs/performance.md); false: one after the "
+        "other with all threads")
     curriculum_episodes: int = _field(
         0, "speed-ratio curriculum: over this many training episodes the upper bound of rho rises linearly from "
            "training.curriculum_speed_ratio to game.speed_ratio's (0: no curriculum)", ge=0)

@@ -33,6 +33,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -122,6 +123,11 @@ class CoTraining:
         self.opponents = Opponents(config, self.players, lanes, seed=tc.seed, device=self.device) if uses_others(
             config) else None
         self.acting = self.players if self.opponents is None else self.opponents.players
+        self.update_pool = None
+        if tc.parallel_updates and self.device.type == "cpu" and torch.get_num_threads() >= 2:
+            # two update threads of one torch thread each instead of one of two (docs/performance.md)
+            torch.set_num_threads(torch.get_num_threads() // 2)
+            self.update_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="peecctl-update")
         self.game = PEECGame(lanes, config.game, config.rewards)
         self.shaping = any(agent.distance_shaping > 0 for agent in (config.agents.pursuer, config.agents.evader))
         self.mediator = Mediator(self.game, features={role: p.features for role, p in self.players.items()})
@@ -235,8 +241,14 @@ class CoTraining:
             self.obs = (step.next_obs_pursuer, step.next_obs_evader)
         learn = time.perf_counter()
         self.phase_seconds["experience"] += learn - toc
-        for (role, player), obs in zip(self.players.items(), self.obs, strict=True):
-            for module, losses in player.learn(obs):
+        if self.update_pool is None:
+            done = [player.learn(obs) for player, obs in zip(self.players.values(), self.obs, strict=True)]
+        else:  # the players' updates share nothing: each on its own core, every op single-threaded
+            futures = [self.update_pool.submit(player.learn, obs)
+                       for player, obs in zip(self.players.values(), self.obs, strict=True)]
+            done = [future.result() for future in futures]
+        for role, updates in zip(self.players, done, strict=True):
+            for module, losses in updates:
                 self._record(role, module, losses)
         self.phase_seconds["learning"] += time.perf_counter() - learn
         self.train_seconds += time.perf_counter() - tic

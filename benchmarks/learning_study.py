@@ -1,0 +1,214 @@
+"""The learning study (issue 13, docs/learning.md): learning recipes at fixed CPU budgets, scored by the panel.
+
+    python benchmarks/learning_study.py --db study.db --budget 3 --seeds 0,1,2 [--recipes A,B,...]
+        [--workers 2] [--panel-episodes 500] [--out study-3m.md] [--list]
+
+For every recipe (a base profile plus ``--set`` overrides, :data:`RECIPES`) and seed, one run
+is trained into the store ``--db`` until its process has used ``--budget`` CPU minutes
+(``time.process_time``, all its threads; one torch thread per run, ``--workers`` runs at a
+time, one per core), then validated and checkpointed where it stopped: a run's budget is
+CPU time, not episodes, so its episode count is whatever the recipe reached (recorded with
+the run; a budgeted run is not reproducible to the episode, the recipe and seed are).
+Then each run is scored with ``peecctl panel``'s library on ``--panel-episodes`` held-out
+episodes (the cells are stored in the same store and reused), and one markdown row per
+recipe is printed: the learned pursuer's P_win against its own evader, flee and random
+steering (mean over seeds, and per seed), its S_P and C_ratio, the learned evader's
+concessions to scripted k = 0 / 40 / 100, the pooled verdicts, episodes reached and CPU
+minutes. A run already in the store (by name) is not trained again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import dataclass
+
+#: Everything the recipes share: the quick profile's sizes unless a recipe says otherwise.
+FEATURES_P = "agents.pursuer.features=bearing,distance,shot_probability,wall_ahead"
+FEATURES_E = "agents.evader.features=bearing,distance,wall_ahead"
+REF_WARMUP = ["agents.pursuer.td3.warmup=reference", "agents.evader.td3.warmup=reference",
+              "agents.pursuer.td3.warmup_steps=20000", "agents.evader.td3.warmup_steps=20000"]
+Q05 = "agents.pursuer.ppo.initial_query_probability=0.05"
+ALL_REFERENCE = "training.opponents.reference_episodes=1000000"
+SHAPING = ["agents.pursuer.distance_shaping=300", "agents.evader.distance_shaping=300"]
+LOW_ENTROPY = "agents.pursuer.ppo.entropy_coef=0.001"
+HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponents.reference_fraction=0.5"]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    what: str
+    profile: str | None
+    overrides: tuple[str, ...]
+
+
+RECIPES = {r.name: r for r in (
+    Recipe("quick-paper", "the quick profile with the paper's recipe (no features, P(q) 0.5, uniform warm-up, co-trained "
+           "from the start)", "quick", ()),
+    Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
+           "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
+    Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),
+    Recipe("features-q05-warm", "+ reference warm-up (20,000 transitions)", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP)),
+    Recipe("references", "features, q 0.05, reference warm-up; every lane meets a reference player (pursuer vs random "
+           "steering, scripted k=40 vs evader) the whole run", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE)),
+    Recipe("references-shaped", "references + distance shaping k = 300 for both learners", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, *SHAPING)),
+    Recipe("references-shaped-ent", "references-shaped + PPO entropy coefficient 0.001 (0.01)", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, *SHAPING, LOW_ENTROPY)),
+    Recipe("half-reference-shaped-ent", "as references-shaped-ent, but only the first 200 episodes against reference "
+           "players, then half the lanes against them and half co-trained", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, *HALF_REFERENCE, *SHAPING, LOW_ENTROPY)),
+)}
+
+
+def budget_name(recipe: str, budget: float, seed: int) -> str:
+    return f"{recipe}-{budget:g}m-s{seed}"
+
+
+def train_budgeted(db: str, recipe: Recipe, seed: int, budget_min: float, experiment: str) -> str:
+    """Train one run until its process has used ``budget_min`` CPU minutes; returns its id."""
+    import torch
+
+    from peecctl.commands.train import profile_file
+    from peecctl.core.config import load_config
+    from peecctl.core.store import Store
+    from peecctl.core.training import CoTraining
+
+    torch.set_num_threads(1)
+    base = load_config(profile_file(recipe.profile)) if recipe.profile else None
+    config = load_config(None, [*recipe.overrides, f"training.seed={seed}", "training.episodes=1000000",
+                                "training.torch_threads=1"], base=base)
+    store = Store(db)
+    name = budget_name(recipe.name, budget_min, seed)
+    trainer = CoTraining(config)
+    start = time.process_time()
+    with store.start_run(config.method.name, config=config, experiment=experiment, name=name) as run:
+        trainer.validate_untrained(run)
+        while not run.should_stop and time.process_time() - start < budget_min * 60:
+            trainer.step()
+            if trainer.validation_due:
+                run.log_metrics(trainer.validate())
+                trainer.save(run)
+        cpu = time.process_time() - start
+        rows = trainer.validate()  # the policies where the budget ran out
+        rows.append({"key": "study/cpu_s", "step": trainer.transitions, "episode": trainer.episodes_done,
+                     "value": cpu})
+        run.log_metrics(rows)
+        trainer.save(run)
+    print(f"{name}: {trainer.episodes_done} episodes in {cpu / 60:.2f} CPU min", file=sys.stderr, flush=True)
+    return run.id
+
+
+def _worker(args) -> str:
+    return train_budgeted(*args)
+
+
+def score(store, run_ids: list[str], episodes: int) -> dict:
+    """The panel of each run (alone with the reference players), as plain numbers."""
+    from peecctl.core.crossplay import crossplay_runs
+    from peecctl.core.panel import analyze_panel, collect_panel
+
+    out = {}
+    for run_id in run_ids:
+        runs = crossplay_runs(store, [run_id], "latest", command="the study")
+        config = runs[0].config
+        result = analyze_panel(collect_panel(store, runs, episodes=episodes, eval_seed=config.evaluation.seed))
+        panel = result.panel
+        p = {e.label if not e.learned else "own": j for j, e in enumerate(panel.evaders)}
+        q = {x.label: i for i, x in enumerate(panel.pursuers)}
+        win = result.metrics["P_win"]
+        curve = store.metrics(run_id, key="study/cpu_s")
+        out[run_id] = {
+            "own": win[0][p["own"]].value, "flee": win[0][p["flee"]].value, "random": win[0][p["random steering"]].value,
+            "S_P": result.metrics["S_P"][0][p["own"]].value, "C_ratio": result.metrics["C_ratio"][0][p["own"]].value,
+            "P_shot": result.metrics["P_shot"][0][p["own"]].value,
+            "k0": win[q["scripted k=0"]][p["own"]].value, "k40": win[q["scripted k=40"]][p["own"]].value,
+            "k100": win[q["scripted k=100"]][p["own"]].value,
+            "verdicts": [v.sentence() for v in result.verdicts],
+            "beats": [None if v.beats is None else v.beats["reference"] for v in result.verdicts],
+            "episodes": int(curve["episode"].iloc[-1]) if len(curve) else None,
+            "cpu_min": float(curve["value"].iloc[-1]) / 60 if len(curve) else None,
+        }
+    return out
+
+
+def _mean(values):
+    values = [v for v in values if v is not None]
+    return sum(values) / len(values) if values else float("nan")
+
+
+def table(rows: dict[str, list[dict]], budget: float) -> str:
+    head = ("| recipe | what it changes | P_win vs own / flee / random (mean; per seed) | S_P | C_ratio | P_shot | "
+            "evader conceded to k=0 / 40 / 100 | strongest beaten (pursuer; evader) | episodes | CPU min |")
+    lines = [f"Budget {budget:g} CPU minutes per run.", "", head, "|" + "---|" * 10]
+    for name, scores in rows.items():
+        recipe = RECIPES[name]
+
+        def triple(keys, scores=scores):
+            mean = " / ".join(f"{_mean([s[k] for s in scores]):.3f}" for k in keys)
+            per = "; ".join(" / ".join(f"{s[k]:.2f}" for k in keys) for s in scores)
+            return f"{mean} ({per})"
+
+        beats = "; ".join(f"{s['beats'][0] or '-'}, {s['beats'][1] or '-'}" for s in scores)
+        lines.append(f"| `{name}` | {recipe.what} | {triple(['own', 'flee', 'random'])} | "
+                     f"{_mean([s['S_P'] for s in scores]):.2f} | {_mean([s['C_ratio'] for s in scores]):.3f} | "
+                     f"{_mean([s['P_shot'] for s in scores]):.3f} | {triple(['k0', 'k40', 'k100'])} | {beats} | "
+                     f"{_mean([s['episodes'] for s in scores]):.0f} | {_mean([s['cpu_min'] for s in scores]):.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--db", default="study.db")
+    parser.add_argument("--budget", type=float, default=3.0, help="CPU minutes per run")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--recipes", default=",".join(RECIPES))
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--panel-episodes", type=int, default=500)
+    parser.add_argument("--experiment", default="learning-study")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--list", action="store_true", help="print the recipes and exit")
+    args = parser.parse_args()
+    if args.list:
+        for recipe in RECIPES.values():
+            print(f"{recipe.name}: {recipe.what}\n    profile {recipe.profile}, --set {' --set '.join(recipe.overrides)}")
+        return
+    from peecctl.core.store import Store
+
+    names = [n.strip() for n in args.recipes.split(",") if n.strip()]
+    unknown = [n for n in names if n not in RECIPES]
+    if unknown:
+        sys.exit(f"unknown recipes {unknown}; see --list")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    store = Store(args.db)
+    have = {}
+    if len(store.runs()):
+        frame = store.runs()
+        have = {str(r["name"]): str(r["id"]) for _, r in frame.iterrows() if r["status"] == "FINISHED"}
+    todo = [(args.db, RECIPES[n], s, args.budget, args.experiment) for n in names for s in seeds
+            if budget_name(n, args.budget, s) not in have]
+    if todo:
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            for run_id in pool.imap_unordered(_worker, todo):
+                print(f"trained {run_id}", file=sys.stderr, flush=True)
+    frame = store.runs()
+    have = {str(r["name"]): str(r["id"]) for _, r in frame.iterrows() if r["status"] == "FINISHED"}
+    rows = {}
+    for name in names:
+        ids = [have[budget_name(name, args.budget, s)] for s in seeds]
+        scores = score(store, ids, args.panel_episodes)
+        rows[name] = [scores[i] for i in ids]
+    text = table(rows, args.budget)
+    print(text)
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()
