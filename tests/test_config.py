@@ -98,3 +98,35 @@ def test_flatten_and_hash():
     assert config_hash(PEECConfig()) == config_hash(load_config())
     assert config_hash(PEECConfig()) != config_hash(load_config(None, ["game.dt=2"]))
     assert to_dict(load_config(None, ["game.dt=2"]))["game"]["dt"] == 2.0
+
+
+def test_the_paper_profile_holds_the_papers_table_field_by_field():
+    from peecctl.commands.train import profile_file
+    from peecctl.core.config import flatten, load_config
+
+    config = flatten(load_config(profile_file("paper")))
+    table = {  # SPEC section 4: the paper's hyperparameter table, and its protocol
+        "hidden_dim": 256, "lr": 3e-4, "gamma": 0.99, "batch_size": 32, "replay_size": 1_000_000,
+        "td3.tau": 0.005, "td3.policy_noise": 0.2, "td3.noise_clip": 0.5, "td3.policy_delay": 5,
+        "td3.exploration_noise": 0.1,
+    }
+    for player in ("pursuer", "evader"):
+        for key, value in table.items():
+            assert config[f"agents.{player}.{key}"] == value, (player, key)
+    assert config["agents.pursuer.ppo.clip"] == 0.2 and config["agents.pursuer.ppo.gae_lambda"] == 0.95
+    assert config["training.episodes"] == 20_000
+    assert config["training.validate_every"] == 250 and config["training.validation_episodes"] == 50
+    # what the paper leaves open, as it leaves it: no derived features, the default-initialised query
+    # policy, uniform warm-up, co-training from the start, SPEC's rewards only
+    for player in ("pursuer", "evader"):
+        assert config[f"agents.{player}.features"] == []
+        assert config[f"agents.{player}.td3.warmup"] == "uniform"
+        assert config[f"agents.{player}.distance_shaping"] == 0
+    assert config["agents.pursuer.ppo.initial_query_probability"] == 0
+    assert config["training.opponents.reference_episodes"] == 0 and config["training.opponents.reference_fraction"] == 0
+    assert config["training.opponents.past_fraction"] == 0 and config["training.curriculum_episodes"] == 0
+    # and SPEC's game, rewards and evaluation whatever the profile
+    defaults = flatten(load_config(None))
+    for key, value in config.items():
+        if key.split(".")[0] in ("game", "rewards", "evaluation", "method"):
+            assert value == defaults[key], key

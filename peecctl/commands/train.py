@@ -29,7 +29,7 @@ from peecctl.core.errors import UsageError
 
 ALL = "all"
 METHODS = (*METHOD_NAMES, ALL)
-PROFILES = ("quick",)
+PROFILES = ("quick", "paper")
 STOPPABLE = ("KILLED", "FAILED")
 
 
@@ -90,7 +90,7 @@ def train(
     k: Annotated[int | None, typer.Option("--k", help="periodic: query every K steps (default: method.k, 30).")] = None,
     config: ConfigFile = None,
     set_: SetOverrides = None,
-    profile: Annotated[str | None, typer.Option("--profile", help="A shipped preset: quick (a few minutes, already learns).")] = None,
+    profile: Annotated[str | None, typer.Option("--profile", help="A shipped preset: quick (a few minutes) or paper (exactly the paper's table; docs/learning.md).")] = None,
     name: Annotated[str | None, typer.Option("--name", help="Name of the run (default: METHOD-seedS-ID).")] = None,
     experiment: Annotated[str, typer.Option("--experiment", help="Experiment the run belongs to.")] = "default",
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "cpu",
