@@ -32,7 +32,7 @@ Range = tuple[float, float]
 Names = tuple[str, ...]  # a list of names, each one of the field's choices (TOML array or "a,b")
 
 #: The derived features a player's internal state may carry (SPEC section 3; peecctl/core/features.py).
-DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading")
+DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading", "wall_ahead")
 #: The reference evaders a learner may train against (SPEC 4b; peecctl/core/agents/reference.py).
 TRAINING_REFERENCE_EVADERS = ("flee", "random-steering")
 
@@ -232,7 +232,8 @@ class AgentConfig:
         "derived features appended to this player's internal state, functions of its other fields only "
         "(SPEC section 3; docs/learning.md): bearing (cos, sin of the estimate in the player's frame), distance "
         "(to the estimate / W), shot_probability (2^(-d/r_sh) at that distance), opponent_heading (cos, sin of the "
-        "last observed opponent heading relative to the player's); [] for none",
+        "last observed opponent heading relative to the player's), wall_ahead (distance to the map edge along the "
+        "heading / W); [] for none",
         choices=DERIVED_FEATURE_NAMES,
     )
     hidden_dim: int = _field(256, "hidden width of every network", ge=1)
@@ -306,6 +307,11 @@ class TrainingConfig:
     parallel_episodes: int = _field(256, "training episodes played at once (lanes of the batched game); the TD3 and PPO schedules in docs/learners.md assume 256", ge=1)
     max_loss: float = _field(1e6, "a loss above this (or NaN) stops the run as FAILED, naming the network", gt=0)
     torch_threads: int = _field(0, "torch CPU threads (0: this job's share of the cores beside the other peecctl jobs of the host, all of them when alone; docs/performance.md)", ge=0)
+    parallel_updates: bool = _field(
+        True,
+        "on a CPU job with 2 or more torch threads, run the pursuer's and the evader's updates at once in two threads, "
+        "each with half the torch threads (their learners share nothing; docs/performance.md); false: one after the "
+        "other with all threads")
     curriculum_episodes: int = _field(
         0, "speed-ratio curriculum: over this many training episodes the upper bound of rho rises linearly from "
            "training.curriculum_speed_ratio to game.speed_ratio's (0: no curriculum)", ge=0)

@@ -321,20 +321,24 @@ class PEECGame:
         shooting_radius=None,
         pursuer_state=None,
         evader_state=None,
+        speed_ratio_range=None,
     ) -> None:
         """Start new episodes in the slots ``indices`` (default: all) from their ``seeds``.
 
         ``speed_ratio``, ``shooting_radius`` (scalars or one value per slot) and
         ``pursuer_state`` / ``evader_state`` ((3,) or (k, 3): x, y, psi) pin a scenario.
+        ``speed_ratio_range`` ``(low, high)`` (scalars or one per slot) draws rho from that range
+        instead of ``game.speed_ratio``, with the episode's own draw (a curriculum).
         """
         idx = None if indices is None else np.atleast_1d(np.asarray(indices, dtype=np.int64))
         k = self.num_episodes if idx is None else len(idx)
         self.start(self.draw_starts(np.broadcast_to(np.asarray(seeds, dtype=np.int64), (k,)),
                                     speed_ratio=speed_ratio, shooting_radius=shooting_radius,
-                                    pursuer_state=pursuer_state, evader_state=evader_state), idx)
+                                    pursuer_state=pursuer_state, evader_state=evader_state,
+                                    speed_ratio_range=speed_ratio_range), idx)
 
     def draw_starts(self, seeds, *, speed_ratio=None, shooting_radius=None, pursuer_state=None,
-                    evader_state=None) -> Starts:
+                    evader_state=None, speed_ratio_range=None) -> Starts:
         """The starts of the episodes ``seeds`` (k,), with the pins of :meth:`reset`; changes nothing."""
         cfg = self.config
         seeds = np.array(seeds, dtype=np.int64, ndmin=1)
@@ -343,7 +347,8 @@ class PEECGame:
         k = len(seeds)
         keys = episode_keys(seeds)
         first = _mixed_uniforms(keys[:, None], _FIRST_DRAWS[None, :])  # (k, 2 + 6 * _START_BLOCK)
-        rho = (_scale(first[:, 0], *cfg.speed_ratio) if speed_ratio is None
+        rho_range = cfg.speed_ratio if speed_ratio_range is None else speed_ratio_range
+        rho = (_scale(first[:, 0], *rho_range) if speed_ratio is None
                else np.broadcast_to(np.asarray(speed_ratio, dtype=float), (k,)))
         r_sh = (_scale(first[:, 1], *cfg.shooting_radius) if shooting_radius is None
                 else np.broadcast_to(np.asarray(shooting_radius, dtype=float), (k,)))
