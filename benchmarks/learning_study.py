@@ -34,6 +34,8 @@ Q05 = "agents.pursuer.ppo.initial_query_probability=0.05"
 ALL_REFERENCE = "training.opponents.reference_episodes=1000000"
 SHAPING = ["agents.pursuer.distance_shaping=300", "agents.evader.distance_shaping=300"]
 LOW_ENTROPY = "agents.pursuer.ppo.entropy_coef=0.001"
+NO_ENTROPY = "agents.pursuer.ppo.entropy_coef=0"
+PPO_EPOCHS_8 = "agents.pursuer.ppo.epochs=8"
 HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponents.reference_fraction=0.5"]
 
 
@@ -60,6 +62,11 @@ RECIPES = {r.name: r for r in (
            (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, *SHAPING)),
     Recipe("references-shaped-ent", "references-shaped + PPO entropy coefficient 0.001 (0.01)", "quick",
            (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, *SHAPING, LOW_ENTROPY)),
+    Recipe("references-shaped-ent0-ep8", "references-shaped, no PPO entropy bonus, 8 PPO epochs per rollout (2)",
+           "quick", (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, *SHAPING, NO_ENTROPY, PPO_EPOCHS_8)),
+    Recipe("references-shaped-ent0-ep8-q10", "references-shaped-ent0-ep8 with initial query probability 0.1", "quick",
+           (FEATURES_P, FEATURES_E, "agents.pursuer.ppo.initial_query_probability=0.1", *REF_WARMUP, ALL_REFERENCE,
+            *SHAPING, NO_ENTROPY, PPO_EPOCHS_8)),
     Recipe("half-reference-shaped-ent", "as references-shaped-ent, but only the first 200 episodes against reference "
            "players, then half the lanes against them and half co-trained", "quick",
            (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, *HALF_REFERENCE, *SHAPING, LOW_ENTROPY)),

@@ -224,7 +224,7 @@ def test_the_report_shows_the_stored_panel_and_says_how_to_make_one(cli, store_c
     db, (run, other) = store_copy
     for r in (run, other):
         assert cli("--db", db, "eval", r, "--episodes", EPISODES).exit_code == 0
-    result = cli("--db", db, "report", "--runs", f"{run},{other}", "--json")
+    result = cli("--db", db, "report", "--runs", f"{run},{other}", "--out", tmp_path / "before.md", "--json")
     assert result.exit_code == 0, result.output
     before = json.loads(result.stdout)["panel"]
     assert before["runs"] == {} and len(before["missing"]) == 2 and before["hint"].startswith(f"peecctl panel {run}")
