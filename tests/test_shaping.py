@@ -59,3 +59,34 @@ def test_shaping_changes_only_the_rewards_the_shaped_players_learners_see(tiny_c
                                (d0 - gamma * d1)[running], rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(seen_shaped["evader"], seen_plain["evader"])
     np.testing.assert_array_equal(shaped.payoff, plain.payoff)  # payoffs keep SPEC's rewards
+
+
+def test_information_shaping_pays_a_survived_query_at_once():
+    from peecctl.core.shaping import information_shaping
+
+    e0, e1 = np.array([300.0, 300.0, 50.0]), np.array([0.0, 310.0, 50.0])
+    terminated = np.array([False, False, True])
+    f = information_shaping(100.0, 0.99, e0, e1, terminated, 1000.0)
+    # Phi = -c e / W: a query sets e to 0 (+30); a stale estimate drifts (-0.99 * 31 + 30 = -0.69); a shot: Phi' = 0
+    assert f == pytest.approx([30.0, -0.69, 5.0])
+
+
+def test_information_shaping_changes_only_the_pursuers_learning_rewards(tiny_config):
+    from peecctl.core.shaping import estimate_error
+
+    plain = CoTraining(tiny_config(episodes=8))
+    shaped = CoTraining(tiny_config("agents.pursuer.information_shaping=100", episodes=8))
+    seen_plain, seen_shaped = _rewards_seen(plain), _rewards_seen(shaped)
+    game = shaped.config.game
+    e0 = estimate_error(shaped.obs[0], shaped.game.evader_xy, game.width, game.height)
+    for trainer in (plain, shaped):
+        trainer.step()
+    running = shaped.game.step_count == 1
+    # the pursuer's next internal state (no reset in these lanes) against the evader's new position
+    e1 = estimate_error(shaped.obs[0], shaped.game.evader_xy, game.width, game.height)
+    gamma = shaped.config.agents.pursuer.gamma
+    assert running.sum() >= 4 and np.any(e1[running] > 0)
+    np.testing.assert_allclose((seen_shaped["pursuer"] - seen_plain["pursuer"])[running],
+                               (-gamma * 100 * e1 + 100 * e0)[running] / game.width, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(seen_shaped["evader"], seen_plain["evader"])
+    np.testing.assert_array_equal(shaped.payoff, plain.payoff)

@@ -251,6 +251,13 @@ class AgentConfig:
         "0: SPEC's rewards only; peecctl/core/shaping.py)",
         ge=0,
     )
+    information_shaping: float = _field(
+        0.0,
+        "weight c of the potential-based shaping gamma*Phi(s') - Phi(s), Phi = -c e/W with e the distance between the "
+        "opponent position this player's internal state holds and the true one, added to the reward its learners see "
+        "(a survived query pays at once; never in payoffs or metrics; 0: off; peecctl/core/shaping.py)",
+        ge=0,
+    )
     amp: str = _field(
         "bf16",
         "autocast precision of the gradient updates: bf16 (AMX on CPU, tensor cores on CUDA) or off (fp32); acting is always fp32",

@@ -52,7 +52,7 @@ from peecctl.core.metrics import compute_metrics
 from peecctl.core.opponents import Opponents, uses_others
 from peecctl.core.rollout import play_episodes, step_players
 from peecctl.core.seeding import TRAINING, VALIDATION, episode_seeds
-from peecctl.core.shaping import distance_shaping
+from peecctl.core.shaping import distance_shaping, estimate_error, information_shaping
 
 STATE_VERSION = 1
 
@@ -129,7 +129,9 @@ class CoTraining:
             torch.set_num_threads(torch.get_num_threads() // 2)
             self.update_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="peecctl-update")
         self.game = PEECGame(lanes, config.game, config.rewards)
-        self.shaping = any(agent.distance_shaping > 0 for agent in (config.agents.pursuer, config.agents.evader))
+        agents = (config.agents.pursuer, config.agents.evader)
+        self.shaping = any(agent.distance_shaping > 0 for agent in agents)
+        self.information = any(agent.information_shaping > 0 for agent in agents)
         self.mediator = Mediator(self.game, features={role: p.features for role, p in self.players.items()})
         self.validation_seeds = episode_seeds(tc.seed, tc.validation_episodes, VALIDATION)
         # counters
@@ -193,13 +195,24 @@ class CoTraining:
 
     # -- one step ---------------------------------------------------------------------------------
 
-    def _learner_reward(self, role: str, reward: np.ndarray, d_before: np.ndarray | None, info) -> np.ndarray:
-        """SPEC's reward of ``role``, plus its distance shaping when configured (peecctl/core/shaping.py)."""
-        agent = getattr(self.config.agents, role)
-        if agent.distance_shaping == 0:
-            return reward
-        return reward + distance_shaping(agent.distance_shaping, agent.gamma, role, d_before, info.distance,
-                                         info.terminated, self.config.game.width)
+    def _learner_reward(self, role: str, reward: np.ndarray, d_before: np.ndarray | None, info,
+                        errors: tuple | None) -> np.ndarray:
+        """SPEC's reward of ``role``, plus its distance and information shaping when configured
+        (peecctl/core/shaping.py); ``errors`` = (before, after) of its estimate, in metres."""
+        agent, width = getattr(self.config.agents, role), self.config.game.width
+        if agent.distance_shaping > 0:
+            reward = reward + distance_shaping(agent.distance_shaping, agent.gamma, role, d_before, info.distance,
+                                               info.terminated, width)
+        if agent.information_shaping > 0:
+            reward = reward + information_shaping(agent.information_shaping, agent.gamma, *errors, info.terminated,
+                                                  width)
+        return reward
+
+    def _estimate_errors(self, obs_pursuer: np.ndarray, obs_evader: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each player's estimate error (m) in these internal states, against the game's true positions."""
+        g = self.config.game
+        return (estimate_error(obs_pursuer, self.game.evader_xy, g.width, g.height),
+                estimate_error(obs_evader, self.game.pursuer_xy, g.width, g.height))
 
     def step(self) -> None:
         """One step of every lane, then whatever learning is due."""
@@ -207,6 +220,7 @@ class CoTraining:
         obs_p, obs_e = self.obs
         starts = self.episode_starts.copy()
         d_before = self.game.distance() if self.shaping else None  # for the distance shaping only
+        errors_before = self._estimate_errors(obs_p, obs_e) if self.information else None  # information shaping
         step = step_players(self.game, self.mediator, self.acting["pursuer"], self.acting["evader"], obs_p, obs_e,
                             deterministic=False)
         toc = time.perf_counter()
@@ -218,8 +232,12 @@ class CoTraining:
         valid_e = valid if self.opponents is None else valid & self.opponents.learns("evader")
         self.pursuer.record_opponent(self.game.evader_xy, info.observed, valid_p)
         self.evader.record_opponent(self.game.pursuer_xy, info.observed, valid_e)
-        reward_p = self._learner_reward("pursuer", info.reward_pursuer, d_before, info)
-        reward_e = self._learner_reward("evader", info.reward_evader, d_before, info)
+        errors = [None, None]
+        if errors_before is not None:
+            after = self._estimate_errors(step.next_obs_pursuer, step.next_obs_evader)
+            errors = [(errors_before[i], after[i]) for i in range(2)]
+        reward_p = self._learner_reward("pursuer", info.reward_pursuer, d_before, info, errors[0])
+        reward_e = self._learner_reward("evader", info.reward_evader, d_before, info, errors[1])
         self.pursuer.observe(obs_p, step.steer_pursuer, step.query, reward_p, step.next_obs_pursuer,
                              info.terminated, info.truncated, starts, valid_p)
         self.evader.observe(obs_e, step.steer_evader, None, reward_e, step.next_obs_evader,
