@@ -36,7 +36,18 @@ SHAPING = ["agents.pursuer.distance_shaping=300", "agents.evader.distance_shapin
 LOW_ENTROPY = "agents.pursuer.ppo.entropy_coef=0.001"
 NO_ENTROPY = "agents.pursuer.ppo.entropy_coef=0"
 PPO_EPOCHS_8 = "agents.pursuer.ppo.epochs=8"
+INFO_100 = "agents.pursuer.information_shaping=100"
+INFO_300 = "agents.pursuer.information_shaping=300"
+INFO_10 = "agents.pursuer.information_shaping=10"
+INFO_30 = "agents.pursuer.information_shaping=30"
+IMITATE_P = "agents.pursuer.td3.imitation=0.4"
+IMITATE_E = "agents.evader.td3.imitation=0.4"
 HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponents.reference_fraction=0.5"]
+#: SPEC's sizes with a denser, cheaper update schedule: 256 lanes, one TD3 update per 256 transitions (512)
+DEFAULT_SIZE = ["agents.pursuer.td3.update_every=256", "agents.evader.td3.update_every=256",
+                "agents.pursuer.td3.warmup_steps=64000", "agents.evader.td3.warmup_steps=64000"]
+HIDDEN_128 = ["agents.pursuer.hidden_dim=128", "agents.evader.hidden_dim=128"]
+REF_WARMUP_ONLY = ["agents.pursuer.td3.warmup=reference", "agents.evader.td3.warmup=reference"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +78,30 @@ RECIPES = {r.name: r for r in (
     Recipe("references-shaped-ent0-ep8-q10", "references-shaped-ent0-ep8 with initial query probability 0.1", "quick",
            (FEATURES_P, FEATURES_E, "agents.pursuer.ppo.initial_query_probability=0.1", *REF_WARMUP, ALL_REFERENCE,
             *SHAPING, NO_ENTROPY, PPO_EPOCHS_8)),
+    Recipe("references-info100", "references + information shaping c = 100 for the pursuer (a survived query at "
+           "e = 300 m pays +30)", "quick", (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, INFO_100)),
+    Recipe("references-info300", "references + information shaping c = 300", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, INFO_300)),
+    Recipe("references-info10", "references + information shaping c = 10", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, INFO_10)),
+    Recipe("references-info30", "references + information shaping c = 30", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, INFO_30)),
+    Recipe("references-shaped-ent-info30", "references-shaped-ent + information shaping c = 30", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, *SHAPING, LOW_ENTROPY, INFO_30)),
+    Recipe("references-shaped-ent-info100", "references-shaped-ent + information shaping c = 100", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, *SHAPING, LOW_ENTROPY, INFO_100)),
+    Recipe("default-references", "SPEC's sizes (hidden 256, 256 lanes), TD3 update every 256 transitions, 64,000 "
+           "transitions of reference warm-up; features, q 0.05, every lane against reference players", None,
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP_ONLY, *DEFAULT_SIZE, ALL_REFERENCE)),
+    Recipe("default128-references", "default-references with hidden 128", None,
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP_ONLY, *DEFAULT_SIZE, *HIDDEN_128, ALL_REFERENCE)),
+    Recipe("references-imitate", "references + TD3+BC imitation of the scripted pursuer's steering (0.4, TD3+BC's "
+           "alpha 2.5) in the pursuer's actor loss", "quick", (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE,
+                                                           IMITATE_P)),
+    Recipe("references-imitate-both", "references-imitate, and the evader imitates flee", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, IMITATE_P, IMITATE_E)),
+    Recipe("references-imitate-info30", "references-imitate + information shaping c = 30", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, IMITATE_P, INFO_30)),
     Recipe("half-reference-shaped-ent", "as references-shaped-ent, but only the first 200 episodes against reference "
            "players, then half the lanes against them and half co-trained", "quick",
            (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, *HALF_REFERENCE, *SHAPING, LOW_ENTROPY)),

@@ -159,6 +159,44 @@ def test_a_uniform_warm_up_is_uniform(tiny_config):
     assert np.corrcoef(actions, guide)[0, 1] < 0.2
 
 
+def test_imitation_pulls_the_actor_towards_the_reference_steering():
+    """td3.imitation: the actor loss's behaviour-cloning term is the mean squared distance to the
+    reference steering on the replayed observations, and training on it brings the actor there."""
+    from peecctl.core.agents.replay import SequenceReplay
+    from peecctl.core.agents.td3 import RecurrentTD3
+
+    config = load_config(None, ["agents.pursuer.td3.imitation=10", "agents.pursuer.td3.policy_delay=1",
+                                "agents.pursuer.batch_size=16", "agents.pursuer.hidden_dim=32",
+                                "agents.pursuer.lr=0.003"])
+    agent = config.agents.pursuer
+    reference = reference_steering("pursuer", config.game)
+    rng = np.random.default_rng(0)
+    lanes, steps = 4, 120
+    replay = SequenceReplay(lanes, OBSERVATION_DIM, 10_000)
+    for t in range(steps):
+        obs = np.concatenate([_obs(*rng.uniform(0.1, 0.9, 2) * GAME.width, rng.uniform(-np.pi, np.pi),
+                                   *rng.uniform(0.1, 0.9, 2) * GAME.width) for _ in range(lanes)])
+        replay.add(obs, rng.uniform(-1, 1, (lanes, 1)), np.zeros(lanes), obs, np.zeros(lanes, bool),
+                   np.zeros(lanes, bool), np.full(lanes, t == 0))
+    td3 = RecurrentTD3(OBSERVATION_DIM, agent, seed=0, reference=reference)
+    batch = td3.sample(replay)
+    target = td3.reference_actions(batch.obs)
+    flat = batch.obs.reshape(-1, OBSERVATION_DIM).numpy()
+    np.testing.assert_allclose(target.reshape(-1).numpy(), reference(flat), atol=1e-6)
+    first = [td3.update(td3.sample(replay))["actor_imitation"] for _ in range(3)]
+    for _ in range(400):
+        last = td3.update(td3.sample(replay))["actor_imitation"]
+    assert last < 0.55 * np.mean(first)  # 0.90 -> 0.40 measured
+    with pytest.raises(ValueError, match="reference"):
+        RecurrentTD3(OBSERVATION_DIM, agent, seed=0).update(batch)
+
+
+def test_imitation_defaults_to_off_and_refuses_negative_weights():
+    assert PEECConfig().agents.pursuer.td3.imitation == 0.0
+    with pytest.raises(ConfigError, match="imitation"):
+        load_config(None, ["agents.pursuer.td3.imitation=-1"])
+
+
 # -- whom the learners meet (training.opponents) and the speed-ratio curriculum -----------------
 
 OPPONENTS = ["training.opponents.reference_episodes=8", "training.opponents.reference_fraction=0.25",
@@ -230,7 +268,7 @@ def test_exact_resume_with_every_recipe_field_set(tiny_config):
     fields = [*OPPONENTS, "training.curriculum_episodes=20", "training.curriculum_speed_ratio=1.5",
               "agents.pursuer.features=bearing,distance,shot_probability", "agents.evader.features=bearing,distance",
               "agents.pursuer.ppo.initial_query_probability=0.05", "agents.pursuer.td3.warmup=reference",
-              "agents.evader.td3.warmup=reference"]
+              "agents.evader.td3.warmup=reference", "agents.pursuer.td3.imitation=1"]
     config = tiny_config(*fields, episodes=40)
     whole = MemorySink()
     uninterrupted = CoTraining(config)

@@ -115,6 +115,13 @@ class TD3Config:
         choices=("uniform", "reference"),
     )
     warmup_noise: float = _field(0.2, "std of the Gaussian noise on the reference warm-up steering", ge=0)
+    imitation: float = _field(
+        0.0,
+        "weight of a behaviour-cloning term in the actor loss, which becomes -Q / mean|Q| + imitation * "
+        "mean((a - a_ref)^2), a_ref the reference player's steering (td3.warmup's) on the replayed observations "
+        "(TD3+BC, Fujimoto & Gu 2021); 0: the paper's TD3, -Q (docs/learning.md)",
+        ge=0,
+    )
     update_every: int = _field(
         512, "transitions added to the replay (all lanes together) per TD3 update (critic step)", ge=1
     )

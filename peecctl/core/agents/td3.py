@@ -12,7 +12,7 @@ Public API (B lanes = parallel episodes, W = burn_in + sequence_length):
 
 | call | shapes |
 |---|---|
-| ``RecurrentTD3(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1)`` | |
+| ``RecurrentTD3(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1, reference=None)`` | reference: obs (N, obs_dim) -> steering (N,), the target of ``td3.imitation`` |
 | ``act(obs, explore=True, uniform=False, guide=None) -> np.ndarray`` | obs (B, obs_dim) -> action (B,) in [-1, 1] |
 | ``reset_hidden(mask)`` | mask (B,) bool: lanes that start a new episode before the next ``act`` (all True with another B: a fresh memory of B lanes) |
 | ``sample(replay) -> SequenceBatch`` | batch_size sequences of W steps, with this learner's rng |
@@ -74,7 +74,8 @@ class RecurrentTD3:
     """
 
     def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
-                 action_dim: int = ACTION_DIM):
+                 action_dim: int = ACTION_DIM, reference=None):
+        self.reference = reference  # obs (N, obs_dim) -> steering (N,): the imitation target (td3.imitation)
         self.obs_dim, self.action_dim, self.config, self.cfg = obs_dim, action_dim, config, config.td3
         self.device = torch.device(device)
         init_seed, noise_seed, rng_seed = learner_seeds(seed, 3)
@@ -187,7 +188,12 @@ class RecurrentTD3:
             # -Q, plus a wall against tanh saturation: a saturated tanh passes no gradient, and an
             # actor whose pre-tanh output reaches |pre| >> 1 would never move again
             saturation = _masked_mean(saturation_penalty(pre_action).mean(-1), batch.mask)
-            actor_loss = -_masked_mean(q, batch.mask) + self.cfg.preactivation_penalty * saturation
+            value = -_masked_mean(q, batch.mask)
+            if self.cfg.imitation > 0:  # TD3+BC: -Q / mean|Q| + imitation * mean (a - a_ref)^2
+                imitation = _masked_mean(((action - self.reference_actions(batch.obs)) ** 2).mean(-1), batch.mask)
+                value = value / (_masked_mean(q.abs(), batch.mask).detach() + 1e-6) + self.cfg.imitation * imitation
+                stats["actor_imitation"] = float(imitation.detach())
+            actor_loss = value + self.cfg.preactivation_penalty * saturation
             self.actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_optimizer.step()
@@ -199,6 +205,14 @@ class RecurrentTD3:
         return stats
 
     @torch.no_grad()
+    def reference_actions(self, obs: torch.Tensor) -> torch.Tensor:
+        """The reference steering (W, batch, 1) on replayed observations (W, batch, obs_dim)."""
+        if self.reference is None:
+            raise ValueError("td3.imitation > 0 needs a reference steering (RecurrentTD3(reference=...))")
+        flat = obs.reshape(-1, obs.shape[-1]).float().cpu().numpy()
+        steering = np.asarray(self.reference(flat), np.float32).reshape(*obs.shape[:-1], 1)
+        return torch.as_tensor(steering, device=obs.device)
+
     def _soft_update(self) -> None:
         for online, target in ((self.actor, self.actor_target), (self.critic1, self.critic1_target),
                                (self.critic2, self.critic2_target)):
