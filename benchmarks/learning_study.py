@@ -41,26 +41,40 @@ INFO_300 = "agents.pursuer.information_shaping=300"
 INFO_10 = "agents.pursuer.information_shaping=10"
 INFO_30 = "agents.pursuer.information_shaping=30"
 IMITATE_P = "agents.pursuer.td3.imitation=0.4"
-IMITATE_E = "agents.evader.td3.imitation=0.4"
+IMITATE_P2 = "agents.pursuer.td3.imitation=2"
+SHAPING_E = "agents.evader.distance_shaping=300"
 HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponents.reference_fraction=0.5"]
-#: SPEC's sizes with a denser, cheaper update schedule: 256 lanes, one TD3 update per 256 transitions (512)
-DEFAULT_SIZE = ["agents.pursuer.td3.update_every=256", "agents.evader.td3.update_every=256",
-                "agents.pursuer.td3.warmup_steps=64000", "agents.evader.td3.warmup_steps=64000"]
-HIDDEN_128 = ["agents.pursuer.hidden_dim=128", "agents.evader.hidden_dim=128"]
-REF_WARMUP_ONLY = ["agents.pursuer.td3.warmup=reference", "agents.evader.td3.warmup=reference"]
+
+
+#: The study's base: the recipe fields at the paper's values and the quick profile's warm-up as
+#: it was while the study ran (5,000 transitions), whatever today's defaults are, so each row
+#: stays what it says. Recipes add their changes on top.
+PAPER_RECIPE = tuple(f"agents.{p}.{k}" for p in ("pursuer", "evader") for k in (
+    "features=[]", "td3.warmup=uniform", "td3.warmup_steps=5000", "td3.imitation=0", "distance_shaping=0",
+    "information_shaping=0", "ppo.initial_query_probability=0", "shot_penalty=0")) + (
+    "training.opponents.reference_fraction=0",)
 
 
 @dataclass(frozen=True)
 class Recipe:
+    """``profile`` + :data:`PAPER_RECIPE` (unless ``paper_base`` is False) + ``overrides``."""
+
     name: str
     what: str
     profile: str | None
     overrides: tuple[str, ...]
+    paper_base: bool = True
 
 
 RECIPES = {r.name: r for r in (
     Recipe("quick-paper", "the quick profile with the paper's recipe (no features, P(q) 0.5, uniform warm-up, co-trained "
            "from the start)", "quick", ()),
+    Recipe("default", "today's `--profile quick` as it is (the defaults the study chose: references-imitate-eshaped)",
+           "quick", (), paper_base=False),
+    Recipe("default-shot900", "default + the pursuer's learners see -1,000 when shot (SPEC's -100 plus shot_penalty "
+           "900; payoffs keep -100)", "quick", ("agents.pursuer.shot_penalty=900",), paper_base=False),
+    Recipe("default-shot900-info30", "default-shot900 + information shaping c = 30", "quick",
+           ("agents.pursuer.shot_penalty=900", INFO_30), paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),
@@ -90,18 +104,13 @@ RECIPES = {r.name: r for r in (
            (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, *SHAPING, LOW_ENTROPY, INFO_30)),
     Recipe("references-shaped-ent-info100", "references-shaped-ent + information shaping c = 100", "quick",
            (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, *SHAPING, LOW_ENTROPY, INFO_100)),
-    Recipe("default-references", "SPEC's sizes (hidden 256, 256 lanes), TD3 update every 256 transitions, 64,000 "
-           "transitions of reference warm-up; features, q 0.05, every lane against reference players", None,
-           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP_ONLY, *DEFAULT_SIZE, ALL_REFERENCE)),
-    Recipe("default128-references", "default-references with hidden 128", None,
-           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP_ONLY, *DEFAULT_SIZE, *HIDDEN_128, ALL_REFERENCE)),
     Recipe("references-imitate", "references + TD3+BC imitation of the scripted pursuer's steering (0.4, TD3+BC's "
            "alpha 2.5) in the pursuer's actor loss", "quick", (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE,
                                                            IMITATE_P)),
-    Recipe("references-imitate-both", "references-imitate, and the evader imitates flee", "quick",
-           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, IMITATE_P, IMITATE_E)),
-    Recipe("references-imitate-info30", "references-imitate + information shaping c = 30", "quick",
-           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, IMITATE_P, INFO_30)),
+    Recipe("references-imitate-eshaped", "references-imitate + distance shaping k = 300 for the evader only", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, IMITATE_P, SHAPING_E)),
+    Recipe("references-imitate2-eshaped", "references-imitate-eshaped with imitation weight 2", "quick",
+           (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, ALL_REFERENCE, IMITATE_P2, SHAPING_E)),
     Recipe("half-reference-shaped-ent", "as references-shaped-ent, but only the first 200 episodes against reference "
            "players, then half the lanes against them and half co-trained", "quick",
            (FEATURES_P, FEATURES_E, Q05, *REF_WARMUP, *HALF_REFERENCE, *SHAPING, LOW_ENTROPY)),
@@ -123,7 +132,8 @@ def train_budgeted(db: str, recipe: Recipe, seed: int, budget_min: float, experi
 
     torch.set_num_threads(1)
     base = load_config(profile_file(recipe.profile)) if recipe.profile else None
-    config = load_config(None, [*recipe.overrides, f"training.seed={seed}", "training.episodes=1000000",
+    base_overrides = PAPER_RECIPE if recipe.paper_base else ()
+    config = load_config(None, [*base_overrides, *recipe.overrides, f"training.seed={seed}", "training.episodes=1000000",
                                 "training.torch_threads=1"], base=base)
     store = Store(db)
     name = budget_name(recipe.name, budget_min, seed)

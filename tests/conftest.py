@@ -44,6 +44,9 @@ TINY_TRAINING = [
         "hidden_dim=16", "td3.warmup_steps=300", "td3.update_every=16", "td3.sequence_length=8", "td3.burn_in=4",
         "opponent_model.sequence_length=32")],
     "agents.pursuer.ppo.rollout_steps=32",
+    # co-trained in every lane, so every learner sees all 8 lanes within a tiny budget; the default's
+    # lanes against reference players are tested in test_recipe.py
+    "training.opponents.reference_fraction=0",
 ]
 
 

@@ -69,7 +69,9 @@ def test_the_mediator_appends_each_players_features_computed_from_its_other_fiel
 
 
 def test_feature_config_default_lists_and_range_check():
-    assert PEECConfig().agents.pursuer.features == ()
+    defaults = PEECConfig().agents
+    assert defaults.pursuer.features == ("bearing", "distance", "shot_probability", "wall_ahead")
+    assert defaults.evader.features == ("bearing", "distance", "wall_ahead")
     assert load_config(None, ["agents.pursuer.features=bearing,distance"]).agents.pursuer.features == (
         "bearing", "distance")
     assert load_config(None, ['agents.evader.features=["distance"]']).agents.evader.features == ("distance",)
@@ -114,14 +116,17 @@ def test_the_initial_query_probability_shows_in_the_first_rollout(p):
 
 
 def test_without_an_initial_query_probability_the_policy_starts_near_one_half():
-    assert _query_rate(load_config(None, ["agents.pursuer.hidden_dim=32"])) == pytest.approx(0.5, abs=0.1)
+    assert PEECConfig().agents.pursuer.ppo.initial_query_probability == 0.05  # the default
+    paper_init = ["agents.pursuer.hidden_dim=32", "agents.pursuer.ppo.initial_query_probability=0"]
+    assert _query_rate(load_config(None, paper_init)) == pytest.approx(0.5, abs=0.1)
 
 
 def test_pdqn_draws_its_random_queries_with_the_initial_query_probability():
     config = load_config(None, ["method.name=pdqn", "agents.pursuer.hidden_dim=16",
                                 "agents.pursuer.ppo.initial_query_probability=0.05"])
     assert _query_rate(config) == pytest.approx(0.05, abs=0.02)  # the warm-up draws k
-    uniform = load_config(None, ["method.name=pdqn", "agents.pursuer.hidden_dim=16"])
+    uniform = load_config(None, ["method.name=pdqn", "agents.pursuer.hidden_dim=16",
+                                 "agents.pursuer.ppo.initial_query_probability=0"])
     assert _query_rate(uniform) == pytest.approx(0.5, abs=0.03)
 
 
@@ -148,7 +153,8 @@ def test_a_reference_warm_up_fills_the_replay_with_the_reference_players_steerin
 
 
 def test_a_uniform_warm_up_is_uniform(tiny_config):
-    trainer = CoTraining(tiny_config("agents.evader.td3.warmup_steps=100000"))
+    assert PEECConfig().agents.evader.td3.warmup == "reference"  # the default; uniform is the paper's
+    trainer = CoTraining(tiny_config("agents.evader.td3.warmup_steps=100000", "agents.evader.td3.warmup=uniform"))
     for _ in range(60):
         trainer.step()
     replay = trainer.evader.replay
@@ -191,8 +197,8 @@ def test_imitation_pulls_the_actor_towards_the_reference_steering():
         RecurrentTD3(OBSERVATION_DIM, agent, seed=0).update(batch)
 
 
-def test_imitation_defaults_to_off_and_refuses_negative_weights():
-    assert PEECConfig().agents.pursuer.td3.imitation == 0.0
+def test_imitation_defaults_to_the_pursuer_only_and_refuses_negative_weights():
+    assert PEECConfig().agents.pursuer.td3.imitation == 0.4 and PEECConfig().agents.evader.td3.imitation == 0.0
     with pytest.raises(ConfigError, match="imitation"):
         load_config(None, ["agents.pursuer.td3.imitation=-1"])
 
@@ -221,7 +227,10 @@ def test_lane_modes_follow_the_phase_and_the_fractions():
     assert later.tolist() == [VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER, VS_PAST_EVADER, VS_PAST_PURSUER,
                               VS_PAST_EVADER, VS_PAST_PURSUER, CO_TRAINED, CO_TRAINED]
     assert lane_modes(8, config, 8, have_past=False).tolist()[2:] == [CO_TRAINED] * 6
-    assert (lane_modes(8, PEECConfig(), 0, True) == CO_TRAINED).all()
+    # the default: every lane against a reference player, half for each learner; the paper: co-trained
+    assert lane_modes(8, PEECConfig(), 0, True).tolist() == [VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER] * 4
+    paper = load_config(None, ["training.opponents.reference_fraction=0"])
+    assert (lane_modes(8, paper, 0, True) == CO_TRAINED).all()
 
 
 def test_a_learner_learns_only_in_the_lanes_it_plays(tiny_config):

@@ -90,3 +90,26 @@ def test_information_shaping_changes_only_the_pursuers_learning_rewards(tiny_con
                                (-gamma * 100 * e1 + 100 * e0)[running] / game.width, rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(seen_shaped["evader"], seen_plain["evader"])
     np.testing.assert_array_equal(shaped.payoff, plain.payoff)
+
+
+def test_the_shot_penalty_costs_only_the_pursuers_learners_and_only_when_shot(tiny_config):
+    from peecctl.core.config import PEECConfig
+
+    assert PEECConfig().agents.pursuer.shot_penalty == 0.0  # SPEC's -100 unless a recipe says otherwise
+    asks = ["agents.pursuer.ppo.initial_query_probability=0.9", "game.shooting_radius=[300, 300]"]
+    plain = CoTraining(tiny_config(*asks, episodes=64))
+    penalised = CoTraining(tiny_config(*asks, "agents.pursuer.shot_penalty=900", episodes=64))
+    seen_plain, seen_penalised = _rewards_seen(plain), _rewards_seen(penalised)
+    infos = []
+    game_step = penalised.game.step
+    penalised.game.step = lambda *a, **k: infos.append(game_step(*a, **k)) or infos[-1]
+    shots = 0
+    for _ in range(30):  # inside the warm-up: both runs play the same episodes
+        plain.step()
+        penalised.step()
+        shot = infos[-1].shot
+        shots += int(shot.sum())
+        np.testing.assert_allclose(seen_penalised["pursuer"] - seen_plain["pursuer"], -900.0 * shot)
+        np.testing.assert_array_equal(seen_penalised["evader"], seen_plain["evader"])
+        np.testing.assert_array_equal(penalised.payoff, plain.payoff)
+    assert shots >= 3

@@ -33,6 +33,9 @@ Names = tuple[str, ...]  # a list of names, each one of the field's choices (TOM
 
 #: The derived features a player's internal state may carry (SPEC section 3; peecctl/core/features.py).
 DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading", "wall_ahead")
+#: Each player's default derived features (the learning study, docs/learning.md); AgentConfig's own default is none.
+PURSUER_FEATURES = ("bearing", "distance", "shot_probability", "wall_ahead")
+EVADER_FEATURES = ("bearing", "distance", "wall_ahead")
 #: The reference evaders a learner may train against (SPEC 4b; peecctl/core/agents/reference.py).
 TRAINING_REFERENCE_EVADERS = ("flee", "random-steering")
 
@@ -108,7 +111,7 @@ class TD3Config:
         ge=0,
     )
     warmup: str = _field(
-        "uniform",
+        "reference",
         "steering during the warm-up: uniform (a ~ U(-1, 1), the paper's TD3) or reference (the reference player's "
         "steering plus Gaussian td3.warmup_noise: the pursuer steers as the scripted pursuer, the evader as flee, so "
         "the replay holds captures and escapes from the start)",
@@ -147,7 +150,7 @@ class PPOConfig:
     value_coef: float = _field(0.5, "weight of the value loss", ge=0)
     max_grad_norm: float = _field(0.5, "gradient norm clip, per network (policy, value)", gt=0)
     initial_query_probability: float = _field(
-        0.0,
+        0.05,
         "P(q = 1) the query policy starts at in every state (SHADOW's PPO, MultiHead PPO's query head; P-DQN and "
         "HyAR draw their random discrete actions with it): the output layer's bias is set to logit(p) and its "
         "weights scaled by 0.01. 0 keeps PyTorch's default initialisation (P near 0.5, as the paper)",
@@ -265,6 +268,14 @@ class AgentConfig:
         "(a survived query pays at once; never in payoffs or metrics; 0: off; peecctl/core/shaping.py)",
         ge=0,
     )
+    shot_penalty: float = _field(
+        0.0,
+        "extra cost the pursuer's learners see when it is shot, on top of SPEC's -100 (the evader is never shot and "
+        "ignores it). SPEC's -100 is less than a timeout costs (-0.5 a step, up to 1,000 steps, plus steering), so a "
+        "payoff-maximising pursuer that cannot capture prefers being shot; never in payoffs or metrics; 0: SPEC's "
+        "reward (docs/learning.md)",
+        ge=0,
+    )
     amp: str = _field(
         "bf16",
         "autocast precision of the gradient updates: bf16 (AMX on CPU, tensor cores on CUDA) or off (fp32); acting is always fp32",
@@ -282,8 +293,10 @@ class AgentConfig:
 class AgentsConfig:
     """Both players' learners."""
 
-    pursuer: AgentConfig = _section(AgentConfig, "the pursuer")
-    evader: AgentConfig = _section(AgentConfig, "the evader")
+    pursuer: AgentConfig = _section(lambda: AgentConfig(features=PURSUER_FEATURES, td3=TD3Config(imitation=0.4)),
+                                    "the pursuer")
+    evader: AgentConfig = _section(lambda: AgentConfig(features=EVADER_FEATURES, distance_shaping=300.0),
+                                   "the evader")
 
 
 @dataclass
@@ -297,8 +310,9 @@ class OpponentsConfig:
         "learned pursuer against opponents.reference_evader, half opponents.reference_pursuer against the learned "
         "evader (0: co-trained from the start, the paper)", ge=0)
     reference_fraction: float = _field(
-        0.0, "after those episodes, the share of lanes in which a learner meets a reference player (half for "
-             "each learner); the rest co-train", ge=0, le=1)
+        1.0, "after those episodes, the share of lanes in which a learner meets a reference player (half for "
+             "each learner); the rest co-train (1: the learners never meet each other while training, the measured "
+             "default; 0: co-trained, the paper; docs/learning.md)", ge=0, le=1)
     reference_pursuer: str = _field(
         "scripted-k40", "the reference pursuer the learned evader meets",
         pattern=(r"scripted-k\d+", "scripted-kK with K >= 0 (the scripted pursuer that queries every K steps)"))

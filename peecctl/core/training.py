@@ -198,7 +198,8 @@ class CoTraining:
     def _learner_reward(self, role: str, reward: np.ndarray, d_before: np.ndarray | None, info,
                         errors: tuple | None) -> np.ndarray:
         """SPEC's reward of ``role``, plus its distance and information shaping when configured
-        (peecctl/core/shaping.py); ``errors`` = (before, after) of its estimate, in metres."""
+        (peecctl/core/shaping.py) and the pursuer's extra ``shot_penalty``; ``errors`` = (before,
+        after) of its estimate, in metres."""
         agent, width = getattr(self.config.agents, role), self.config.game.width
         if agent.distance_shaping > 0:
             reward = reward + distance_shaping(agent.distance_shaping, agent.gamma, role, d_before, info.distance,
@@ -206,6 +207,8 @@ class CoTraining:
         if agent.information_shaping > 0:
             reward = reward + information_shaping(agent.information_shaping, agent.gamma, *errors, info.terminated,
                                                   width)
+        if role == "pursuer" and agent.shot_penalty > 0:
+            reward = reward - agent.shot_penalty * info.shot
         return reward
 
     def _estimate_errors(self, obs_pursuer: np.ndarray, obs_evader: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
