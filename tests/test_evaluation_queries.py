@@ -26,8 +26,8 @@ def shadow_state(config, p: float) -> dict:
     return {"players": {role: pl.policy_state_dict() for role, pl in players.items()}}
 
 
-def observations(n: int, seed: int = 0) -> np.ndarray:
-    return np.random.default_rng(seed).uniform(-1, 1, size=(n, OBSERVATION_DIM)).astype(np.float32)
+def observations(n: int, seed: int = 0, dim: int = OBSERVATION_DIM) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1, 1, size=(n, dim)).astype(np.float32)
 
 
 def test_observation_uniforms_are_uniform_and_depend_only_on_the_row():
@@ -43,7 +43,7 @@ def test_greedy_never_queries_below_one_half_and_sampled_queries_at_its_probabil
     config = tiny_config()
     pursuer = build_players(config, learning=False)["pursuer"]
     constant_query_probability(pursuer, 0.3)
-    obs = observations(4000, seed=1)
+    obs = observations(4000, seed=1, dim=pursuer.obs_dim)
     pursuer.begin(len(obs))
     _, greedy = pursuer.act(obs, deterministic=True)
     assert greedy.sum() == 0
@@ -58,7 +58,7 @@ def test_greedy_never_queries_below_one_half_and_sampled_queries_at_its_probabil
 def test_mhppo_samples_its_query_head_and_keeps_the_mean_steering(tiny_config):
     config = tiny_config("method.name=mhppo")
     pursuer = build_players(config, learning=False)["pursuer"]
-    obs = observations(500, seed=2)
+    obs = observations(500, seed=2, dim=pursuer.obs_dim)
     pursuer.begin(len(obs))
     greedy_steer, greedy_q = pursuer.act(obs, deterministic=True)
     logit = pursuer.mhppo.policy(torch.as_tensor(obs)[None], pursuer.mhppo._zero_hidden(len(obs))[0])[0][0]

@@ -166,7 +166,12 @@ def test_resume_reruns_only_the_unfinished_jobs(tmp_path):
 
 
 def _validation_rows(rows) -> list[tuple]:
-    return sorted((r["key"], r["step"], r["episode"], r["value"]) for r in rows if r["key"].startswith("validation/"))
+    """Sorted (key, step, episode, value); an undefined value (NaN, e.g. C_gap of a run that never
+    queries) reads "nan" so that two of them compare equal."""
+    def value(v):
+        return "nan" if v != v else v
+    return sorted((r["key"], r["step"], r["episode"], value(r["value"])) for r in rows
+                  if r["key"].startswith("validation/"))
 
 
 def _kill_workers_once_saved(state: "os.PathLike", stopped: threading.Event) -> None:
@@ -181,7 +186,7 @@ def _kill_workers_once_saved(state: "os.PathLike", stopped: threading.Event) -> 
 
 def test_a_job_whose_worker_is_sigkilled_resumes_from_its_last_validation_to_the_same_numbers(tmp_path):
     (job,) = sweep_jobs({"plain": tiny("training.validate_every=4", episodes=12)}, eval_episodes=EVAL)
-    uninterrupted = run_job(job, 1)  # validations at 0, 4, 10, 12 episodes
+    uninterrupted = run_job(job, 1)  # validations at 0 and every 4 episodes or more
     assert uninterrupted.ok, uninterrupted.error
     store = Store(str(tmp_path / "runs.db"))
     folder = job_state_dir(store.artifacts_dir, "exp", job.name)
@@ -210,7 +215,8 @@ def test_a_job_whose_worker_is_sigkilled_resumes_from_its_last_validation_to_the
     stored = store.episodes(run_id)
     assert stored["outcome"].tolist() == uninterrupted.episodes["outcome"].tolist()
     assert stored["pursuer_payoff"].tolist() == uninterrupted.episodes["pursuer_payoff"].tolist()
-    assert store.artifacts(run_id)["step"].tolist() == [4, 10, 12]  # every validation's policy checkpoint
+    validated = sorted({r["episode"] for r in uninterrupted.rows if r["key"] == "validation/P_win" and r["episode"] > 0})
+    assert len(validated) >= 2 and store.artifacts(run_id)["step"].tolist() == validated  # every validation's checkpoint
     assert not folder.exists()  # a FINISHED job's resume state is removed
 
 

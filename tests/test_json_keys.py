@@ -286,8 +286,9 @@ def test_ablate(store):
     from peecctl.commands.ablate import _print
 
     db, _, _ = store
-    data = json.loads(invoke("--db", db, "ablate", "opponent-model", *TINY, "--episodes", 4, "--eval-episodes", 2,
-                             "--workers", 1, "--experiment", "ab", "--json").stdout)
+    asks = ["--set", "agents.pursuer.ppo.initial_query_probability=0"]  # P(q) near 1/2: queries, so BIAC is defined
+    data = json.loads(invoke("--db", db, "ablate", "opponent-model", *TINY, *asks, "--episodes", 4,
+                             "--eval-episodes", 2, "--workers", 1, "--experiment", "ab", "--json").stdout)
     with watched_tables() as tables:
         _print(data["jobs"], data["experiment"], as_json=False)
     (table,) = tables

@@ -193,8 +193,8 @@ def test_imitation_pulls_the_actor_towards_the_reference_steering():
     for _ in range(400):
         last = td3.update(td3.sample(replay))["actor_imitation"]
     assert last < 0.55 * np.mean(first)  # 0.90 -> 0.40 measured
-    with pytest.raises(ValueError, match="reference"):
-        RecurrentTD3(OBSERVATION_DIM, agent, seed=0).update(batch)
+    without = RecurrentTD3(OBSERVATION_DIM, agent, seed=0)  # no reference (HyAR's latent TD3): the paper's loss
+    assert "actor_imitation" not in without.update(batch)
 
 
 def test_imitation_defaults_to_the_pursuer_only_and_refuses_negative_weights():

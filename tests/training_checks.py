@@ -49,10 +49,10 @@ def assert_same_parameters(a: torch.nn.Module, b: torch.nn.Module) -> None:
         assert torch.equal(x, y)
 
 
-def assert_acts_alike(player, other, obs_dim: int = 18, lanes: int = 5, steps: int = 3) -> None:
+def assert_acts_alike(player, other, obs_dim: int | None = None, lanes: int = 5, steps: int = 3) -> None:
     """Two pursuers (the trained one, one loaded from its policy checkpoint) give the same
-    deterministic actions from fresh memories."""
-    obs = np.random.default_rng(0).random((lanes, obs_dim)).astype(np.float32)
+    deterministic actions from fresh memories (``obs_dim``: the player's internal state width)."""
+    obs = np.random.default_rng(0).random((lanes, obs_dim or player.obs_dim)).astype(np.float32)
     with player.separate_memory():
         player.begin(lanes)
         other.begin(lanes)

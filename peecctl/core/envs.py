@@ -73,6 +73,18 @@ def _pins(options: dict | None, strict: bool = True) -> dict:
     return {_PIN_KEYS[k]: v for k, v in options.items() if k in _PIN_KEYS}
 
 
+def view_config(config: PEECConfig | None) -> PEECConfig:
+    """The config a view runs: the given one (a run's config: its players' derived features), or
+    SPEC's game with SPEC's 18-field internal states (no derived features: those are part of
+    peecctl's learning recipe, docs/learning.md, not of the game)."""
+    if config is not None:
+        return config
+    config = PEECConfig()
+    for role in ("pursuer", "evader"):
+        getattr(config.agents, role).features = ()
+    return config
+
+
 def _features(config: PEECConfig) -> dict[str, tuple[str, ...]]:
     """Each player's derived features (``agents.<player>.features``), for the Mediator."""
     return {role: tuple(getattr(config.agents, role).features) for role in ("pursuer", "evader")}
@@ -122,7 +134,7 @@ class SingleEpisode:
     """
 
     def __init__(self, config: PEECConfig | None = None):
-        self.config = config or PEECConfig()
+        self.config = view_config(config)
         self.game = PEECGame(1, self.config.game, self.config.rewards)
         self.mediator = Mediator(self.game, _features(self.config))
         self.obs = None  # (pursuer obs, evader obs), each (1, 18 + derived features); None before the first reset
@@ -233,7 +245,7 @@ class _PEECVectorEnv(VectorEnv):
     player = "pursuer"
 
     def __init__(self, num_envs: int = 1, config: PEECConfig | None = None):
-        self.config = config or PEECConfig()
+        self.config = view_config(config)
         self.num_envs = num_envs
         self.game = PEECGame(num_envs, self.config.game, self.config.rewards)
         self.mediator = Mediator(self.game, _features(self.config))

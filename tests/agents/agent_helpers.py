@@ -12,6 +12,8 @@ def small_config(**changes) -> AgentConfig:
     """SPEC's AgentConfig with narrow networks and fp32 updates; ``td3=``/``ppo=``/``opponent_model=``
     take dicts of changes to those sections."""
     base = AgentConfig()
+    # the PyTorch-initialised query head (P(q) near 1/2, the paper's), not the default recipe's 0.05
+    changes.setdefault("ppo", {}).setdefault("initial_query_probability", 0.0)
     sections = {}
     for name in ("td3", "ppo", "opponent_model"):
         if name in changes:

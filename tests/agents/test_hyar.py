@@ -287,13 +287,13 @@ def test_a_policy_checkpoint_holds_only_the_acting_networks_and_acts_as_the_trai
     assert "latent_low" in policy["players"]["pursuer"]["hyar"]["vae"]
     players = load_players(trainer.config, policy)
     assert players["pursuer"].replay is None
-    assert_acts_alike(trainer.pursuer, players["pursuer"], obs_dim=OBS_DIM)
+    assert_acts_alike(trainer.pursuer, players["pursuer"], obs_dim=trainer.pursuer.obs_dim)
 
 
 def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(trained):
     uninterrupted, whole, _ = trained
     config = tiny()
-    first, parts = interrupted_run(config, steps=100)
+    first, parts = interrupted_run(config, steps=140)
     assert 8 <= first.episodes_done < 16 and first.pursuer.td3_updates > 0
     resumed = resume(first, parts, config)
     assert comparable(parts.rows) == comparable(whole.rows)

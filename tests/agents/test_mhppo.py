@@ -253,7 +253,7 @@ def test_a_policy_checkpoint_holds_only_the_actor_and_acts_as_the_trained_pursue
     assert set(policy["players"]["pursuer"]["mhppo"]["policy"]) == set(full["policy"])  # log_std included
     players = load_players(config, policy)
     assert isinstance(players["pursuer"], MultiHeadPPOPlayer)
-    obs = np.random.default_rng(0).random((5, 18)).astype(np.float32)
+    obs = np.random.default_rng(0).random((5, trainer.pursuer.obs_dim)).astype(np.float32)
     with trainer.pursuer.separate_memory():
         trainer.pursuer.begin(5)
         players["pursuer"].begin(5)

@@ -290,7 +290,7 @@ def test_the_player_decays_epsilon_and_stores_k_with_both_parameters(tiny_config
     player = PDQNPlayer("pursuer", config, lanes=3)
     player.explore = True
     assert player.epsilon == 1.0
-    obs = np.random.default_rng(0).normal(size=(3, 18)).astype(np.float32)
+    obs = np.random.default_rng(0).normal(size=(3, player.obs_dim)).astype(np.float32)
     steer, q = player.act(obs, deterministic=False)
     valid = np.array([True, True, False])
     player.observe(obs, steer, q, np.zeros(3), obs, np.zeros(3, bool), np.zeros(3, bool), np.ones(3, bool), valid)

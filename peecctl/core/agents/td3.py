@@ -75,7 +75,9 @@ class RecurrentTD3:
 
     def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
                  action_dim: int = ACTION_DIM, reference=None):
-        self.reference = reference  # obs (N, obs_dim) -> steering (N,): the imitation target (td3.imitation)
+        # obs (N, obs_dim) -> steering (N,): the imitation target of td3.imitation; without one (HyAR's latent
+        # TD3) the actor loss is the paper's
+        self.reference = reference
         self.obs_dim, self.action_dim, self.config, self.cfg = obs_dim, action_dim, config, config.td3
         self.device = torch.device(device)
         init_seed, noise_seed, rng_seed = learner_seeds(seed, 3)
@@ -189,7 +191,7 @@ class RecurrentTD3:
             # actor whose pre-tanh output reaches |pre| >> 1 would never move again
             saturation = _masked_mean(saturation_penalty(pre_action).mean(-1), batch.mask)
             value = -_masked_mean(q, batch.mask)
-            if self.cfg.imitation > 0:  # TD3+BC: -Q / mean|Q| + imitation * mean (a - a_ref)^2
+            if self.cfg.imitation > 0 and self.reference is not None:  # TD3+BC: -Q / mean|Q| + imitation * BC
                 imitation = _masked_mean(((action - self.reference_actions(batch.obs)) ** 2).mean(-1), batch.mask)
                 value = value / (_masked_mean(q.abs(), batch.mask).detach() + 1e-6) + self.cfg.imitation * imitation
                 stats["actor_imitation"] = float(imitation.detach())
