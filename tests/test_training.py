@@ -120,3 +120,22 @@ def test_parallel_updates_give_the_numbers_of_a_one_thread_run(tiny_config):
     sequential.run(b)
     assert comparable(a.rows) == comparable(b.rows)
     assert any(r["key"] == "train/evader/navigation/critic_loss" for r in a.rows)
+
+
+def test_a_resume_before_the_first_episode_ends_does_not_validate_the_untrained_policies_again(tiny_config):
+    """Killed after the episode-0 validation and before any episode ended, then resumed: the
+    episode-0 rows are logged once, as in an uninterrupted run."""
+    from tests.training_checks import through_a_file
+
+    config = tiny_config(episodes=8)
+    first, sink = CoTraining(config), MemorySink()
+    first.validate_untrained(sink)
+    for _ in range(5):
+        first.step()
+    assert first.episodes_done == 0
+    resumed = CoTraining(config)
+    resumed.load_state_dict(through_a_file(first.state_dict()))
+    rest = MemorySink()
+    resumed.run(rest)
+    assert not [r for r in rest.rows if r["key"] == "validation/P_win" and r["episode"] == 0]
+    assert [r["episode"] for r in rest.rows if r["key"] == "validation/P_win"][-1] == 8

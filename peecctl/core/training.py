@@ -139,6 +139,7 @@ class CoTraining:
         self.episodes_done = 0
         self.transitions = 0              # valid transitions of all lanes
         self.validations = 0
+        self.validated_untrained = False  # the episode-0 validation is logged (a resume must not log it twice)
         self.train_seconds = 0.0
         self.phase_seconds: dict[str, float] = defaultdict(float)  # acting, experience, validation
         # what happened since the last validation
@@ -307,6 +308,7 @@ class CoTraining:
     def validate_untrained(self, sink: Sink) -> None:
         """Validate the untrained policies (episode 0), so every curve starts where learning did."""
         sink.log_metrics(self._validate_rows(count=False))
+        self.validated_untrained = True
 
     def validate(self) -> list[dict]:
         """Play the validation episodes deterministically; metric rows of this validation."""
@@ -342,7 +344,7 @@ class CoTraining:
     def run(self, sink: Sink, progress: Callable[[CoTraining, dict | None], None] | None = None) -> dict | None:
         """Train until the budget is spent or the sink asks to stop; returns the last validation."""
         last = None
-        if self.episodes_done == 0 and not sink.should_stop:
+        if not self.validated_untrained and not sink.should_stop:
             self.validate_untrained(sink)
         while not self.done and not sink.should_stop:
             self.step()
@@ -379,6 +381,7 @@ class CoTraining:
             "mediator": self.mediator.state_dict(),
             "counters": {"episodes_started": self.episodes_started, "episodes_done": self.episodes_done,
                          "transitions": self.transitions, "validations": self.validations,
+                         "validated_untrained": self.validated_untrained,
                          "train_seconds": self.train_seconds, "phase_seconds": dict(self.phase_seconds)},
             "since_validation": {"losses": {k: list(v) for k, v in self.losses.items()},
                                  "finished": [list(f) for f in self.finished]},
@@ -398,6 +401,7 @@ class CoTraining:
         c = state["counters"]
         self.episodes_started, self.episodes_done = c["episodes_started"], c["episodes_done"]
         self.transitions, self.validations = c["transitions"], c["validations"]
+        self.validated_untrained = c.get("validated_untrained", True)
         self.train_seconds = c["train_seconds"]
         self.phase_seconds = defaultdict(float, c.get("phase_seconds", {}))
         self.losses = defaultdict(list, {k: list(v) for k, v in state["since_validation"]["losses"].items()})
