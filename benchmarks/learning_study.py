@@ -46,18 +46,17 @@ SHAPING_E = "agents.evader.distance_shaping=300"
 HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponents.reference_fraction=0.5"]
 
 
-#: The study's base: the recipe fields at the paper's values and the quick profile's warm-up as
-#: it was while the study ran (5,000 transitions), whatever today's defaults are, so each row
-#: stays what it says. Recipes add their changes on top.
-PAPER_RECIPE = tuple(f"agents.{p}.{k}" for p in ("pursuer", "evader") for k in (
-    "features=[]", "td3.warmup=uniform", "td3.warmup_steps=5000", "td3.imitation=0", "distance_shaping=0",
-    "information_shaping=0", "ppo.initial_query_probability=0", "shot_penalty=0")) + (
-    "training.opponents.reference_fraction=0",)
+#: With ``paper_base`` (the default) a recipe's profile is laid over ``--profile paper``, so every
+#: recipe field starts at the paper's value whatever today's defaults are, and the warm-up is the
+#: quick profile's as it was while the study ran (5,000 transitions): each row stays what it says.
+#: (parallel_updates as then too; with the study's one torch thread it changes nothing.)
+STUDY_BASE = ("agents.pursuer.td3.warmup_steps=5000", "agents.evader.td3.warmup_steps=5000",
+              "training.parallel_updates=true")
 
 
 @dataclass(frozen=True)
 class Recipe:
-    """``profile`` + :data:`PAPER_RECIPE` (unless ``paper_base`` is False) + ``overrides``."""
+    """``profile`` (over the paper profile and :data:`STUDY_BASE` unless ``paper_base`` is False) + ``overrides``."""
 
     name: str
     what: str
@@ -121,20 +120,28 @@ def budget_name(recipe: str, budget: float, seed: int) -> str:
     return f"{recipe}-{budget:g}m-s{seed}"
 
 
+def recipe_config(recipe: Recipe, seed: int):
+    """The config one run of ``recipe`` trains with (its episodes unbounded: the budget is CPU time)."""
+    from peecctl.commands.train import profile_file
+    from peecctl.core.config import load_config
+
+    base = load_config(profile_file("paper")) if recipe.paper_base else None
+    if recipe.profile:
+        base = load_config(profile_file(recipe.profile), base=base)
+    overrides = [*(STUDY_BASE if recipe.paper_base else ()), *recipe.overrides]
+    return load_config(None, [*overrides, f"training.seed={seed}", "training.episodes=1000000",
+                              "training.torch_threads=1"], base=base)
+
+
 def train_budgeted(db: str, recipe: Recipe, seed: int, budget_min: float, experiment: str) -> str:
     """Train one run until its process has used ``budget_min`` CPU minutes; returns its id."""
     import torch
 
-    from peecctl.commands.train import profile_file
-    from peecctl.core.config import load_config
     from peecctl.core.store import Store
     from peecctl.core.training import CoTraining
 
     torch.set_num_threads(1)
-    base = load_config(profile_file(recipe.profile)) if recipe.profile else None
-    base_overrides = PAPER_RECIPE if recipe.paper_base else ()
-    config = load_config(None, [*base_overrides, *recipe.overrides, f"training.seed={seed}", "training.episodes=1000000",
-                                "training.torch_threads=1"], base=base)
+    config = recipe_config(recipe, seed)
     store = Store(db)
     name = budget_name(recipe.name, budget_min, seed)
     trainer = CoTraining(config)
