@@ -271,21 +271,14 @@ def test_past_opponents_are_the_recorded_checkpoints(tiny_config):
 
 
 def test_exact_resume_with_every_recipe_field_set(tiny_config):
-    from peecctl.core.training import MemorySink
-    from tests.training_checks import assert_same_parameters, comparable, interrupted_run, resume
+    from tests.training_checks import assert_same_parameters, resumed_run
 
     fields = [*OPPONENTS, "training.curriculum_episodes=20", "training.curriculum_speed_ratio=1.5",
               "agents.pursuer.features=bearing,distance,shot_probability", "agents.evader.features=bearing,distance",
               "agents.pursuer.ppo.initial_query_probability=0.05", "agents.pursuer.td3.warmup=reference",
               "agents.evader.td3.warmup=reference", "agents.pursuer.td3.imitation=1"]
-    config = tiny_config(*fields, episodes=40)
-    whole = MemorySink()
-    uninterrupted = CoTraining(config)
-    uninterrupted.run(whole)
-    first, parts = interrupted_run(config, steps=450)
+    uninterrupted, first, resumed = resumed_run(tiny_config(*fields, episodes=40), steps=450)
     assert 16 <= first.episodes_done < 40
-    resumed = resume(first, parts, config)
-    assert comparable(parts.rows) == comparable(whole.rows)
     assert_same_parameters(uninterrupted.pursuer.navigation.actor, resumed.pursuer.navigation.actor)
     assert_same_parameters(uninterrupted.opponents.past["evader"].navigation.actor,
                            resumed.opponents.past["evader"].navigation.actor)

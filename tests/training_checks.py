@@ -36,6 +36,18 @@ def interrupted_run(config, steps: int) -> tuple[CoTraining, MemorySink]:
     return first, sink
 
 
+def resumed_run(config, steps: int) -> tuple[CoTraining, CoTraining, CoTraining]:
+    """``config`` trained whole, and again stopped after ``steps`` steps and resumed from its saved
+    state; asserts that both give the same rows. Returns (uninterrupted, stopped, resumed)."""
+    whole = MemorySink()
+    uninterrupted = CoTraining(config)
+    uninterrupted.run(whole)
+    first, parts = interrupted_run(config, steps)
+    resumed = resume(first, parts, config)
+    assert comparable(parts.rows) == comparable(whole.rows)
+    return uninterrupted, first, resumed
+
+
 def resume(first: CoTraining, sink: MemorySink, config) -> CoTraining:
     """A new trainer from ``first``'s saved state, run to the end into ``sink``."""
     resumed = CoTraining(config)

@@ -15,8 +15,9 @@ The loop, one step of all B lanes at a time (:meth:`CoTraining.step`):
    sequence buffer is full.
 
 Whom the learners meet is ``training.opponents`` (:mod:`peecctl.core.opponents`): by default
-each other in every lane (the paper); else some lanes pair a learner with a reference player
-or a past checkpoint of its opponent, and a learner learns only from the lanes it plays in.
+a reference player in every lane (half the lanes for each learner; docs/learning.md), with
+``reference_fraction = 0`` each other everywhere (the paper); lanes may also pair a learner
+with a past checkpoint of its opponent. A learner learns only from the lanes it plays in.
 ``training.curriculum_episodes`` widens rho's range over the first episodes.
 
 Every ``training.validate_every`` finished episodes (and at the end) the current policies
@@ -119,7 +120,7 @@ class CoTraining:
         self.players = build_players(config, self.device, tc.seed, lanes)
         for player in self.players.values():
             player.explore = True
-        # whom the learners meet in each lane (training.opponents); the paper: each other, everywhere
+        # whom the learners meet in each lane (training.opponents); the paper's co-training: None
         self.opponents = Opponents(config, self.players, lanes, seed=tc.seed, device=self.device) if uses_others(
             config) else None
         self.acting = self.players if self.opponents is None else self.opponents.players

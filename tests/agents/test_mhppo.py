@@ -21,8 +21,7 @@ from peecctl.core.training import CoTraining, MemorySink
 from tests.training_checks import (
     assert_same_parameters,
     comparable,
-    interrupted_run,
-    resume,
+    resumed_run,
 )
 
 OBS_DIM = 5
@@ -228,15 +227,9 @@ def test_a_tiny_co_training_run_updates_the_multihead_actor(tiny_config):
 
 
 def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(tiny_config):
-    config = tiny_config("method.name=mhppo", episodes=24)
-    whole = MemorySink()
-    uninterrupted = CoTraining(config)
-    uninterrupted.run(whole)
-
-    first, parts = interrupted_run(config, steps=150)  # stops mid-rollout
+    uninterrupted, first, resumed = resumed_run(tiny_config("method.name=mhppo", episodes=24), steps=150)
+    # it stopped mid-rollout
     assert 8 <= first.episodes_done < 24 and 0 < first.pursuer.rollout.step < first.pursuer.rollout.obs.shape[0]
-    resumed = resume(first, parts, config)
-    assert comparable(parts.rows) == comparable(whole.rows)
     assert_same_parameters(uninterrupted.pursuer.mhppo.policy, resumed.pursuer.mhppo.policy)
 
 

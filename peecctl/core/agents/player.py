@@ -55,8 +55,9 @@ class LearningPlayer:
             self.opponent_model = OpponentModel(self.agent, config.game, device, seed=opponent_model_seed, lanes=lanes)
         self.explore = False  # training sets True: exploration noise, sampled actions, warm-up
         self.query_sampling_seed: int | None = None  # set: a Bernoulli query policy samples q when not exploring
-        # td3.warmup = reference: the reference player's steering guides the warm-up (SPEC 4b)
-        self.warmup_policy = reference_steering(role, config.game) if self.agent.td3.warmup == "reference" else None
+        # the reference player's steering (SPEC 4b): it guides the warm-up (td3.warmup = reference) and is
+        # what td3.imitation pulls SHADOW's navigation towards
+        self.reference_steering = reference_steering(role, config.game)
         self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
         self.transitions = 0  # valid transitions observed so far (all lanes)
         self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates
@@ -99,7 +100,7 @@ class LearningPlayer:
 
     def warmup_steering(self, obs: np.ndarray) -> np.ndarray | None:
         """The steering (B,) a reference warm-up follows (before its noise), or None: uniform warm-up."""
-        return None if self.warmup_policy is None else self.warmup_policy(obs)
+        return self.reference_steering(obs) if self.agent.td3.warmup == "reference" else None
 
     def query_uniforms(self, obs: np.ndarray) -> np.ndarray | None:
         """The uniforms a sampled evaluation query draws q ~ Bernoulli(P(q = 1)) from (hashed from

@@ -22,7 +22,6 @@ import numpy as np
 from peecctl.core.agents.networks import learner_seeds
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.agents.ppo import RecurrentPPO
-from peecctl.core.agents.reference import reference_steering
 from peecctl.core.agents.replay import SequenceReplay
 from peecctl.core.agents.td3 import RecurrentTD3
 from peecctl.core.config import PEECConfig
@@ -41,7 +40,7 @@ class ShadowPlayer(LearningPlayer):
         nav_seed, query_seed, model_seed = learner_seeds(seed, 3)
         super().__init__(role, config, device, model_seed, lanes)
         self.navigation = RecurrentTD3(self.obs_dim, self.agent, device, seed=nav_seed, lanes=lanes,
-                                       reference=reference_steering(role, config.game))
+                                       reference=self.reference_steering)
         self.replay = SequenceReplay(lanes, self.obs_dim, self.agent.replay_size, device=device) if learning else None
         self.query_rule = query_rule if role == "pursuer" else None
         self.query = None

@@ -209,8 +209,6 @@ class RecurrentTD3:
     @torch.no_grad()
     def reference_actions(self, obs: torch.Tensor) -> torch.Tensor:
         """The reference steering (W, batch, 1) on replayed observations (W, batch, obs_dim)."""
-        if self.reference is None:
-            raise ValueError("td3.imitation > 0 needs a reference steering (RecurrentTD3(reference=...))")
         flat = obs.reshape(-1, obs.shape[-1]).float().cpu().numpy()
         steering = np.asarray(self.reference(flat), np.float32).reshape(*obs.shape[:-1], 1)
         return torch.as_tensor(steering, device=obs.device)
