@@ -124,7 +124,7 @@ def test_the_paper_profile_holds_the_papers_table_field_by_field():
         assert config[f"agents.{player}.distance_shaping"] == 0
         assert config[f"agents.{player}.information_shaping"] == 0 and config[f"agents.{player}.td3.imitation"] == 0
         assert config[f"agents.{player}.shot_penalty"] == 0
-    assert config["agents.pursuer.ppo.initial_query_probability"] == 0
+    assert config["agents.pursuer.ppo.initial_query_probability"] == 0 and config["agents.pursuer.ppo.imitation"] == 0
     assert config["training.opponents.reference_episodes"] == 0 and config["training.opponents.reference_fraction"] == 0
     assert config["training.opponents.past_fraction"] == 0 and config["training.curriculum_episodes"] == 0
     # and SPEC's game, rewards and evaluation whatever the profile

@@ -203,6 +203,82 @@ def test_imitation_defaults_to_the_pursuer_only_and_refuses_negative_weights():
         load_config(None, ["agents.pursuer.td3.imitation=-1"])
 
 
+def test_the_reference_query_rule_asks_once_the_last_observation_is_period_steps_old():
+    from peecctl.core.agents.reference import reference_query
+
+    obs = np.zeros((2, 3, OBSERVATION_DIM), np.float32)  # any leading shape: (L, N, obs_dim) as the PPO update's
+    obs[..., FIELD["elapsed"]] = np.array([[0, 99, 100], [101, 250, 1000]]) / GAME.max_steps
+    np.testing.assert_array_equal(reference_query(100, GAME)(obs), [[0, 0, 1], [1, 1, 1]])
+    np.testing.assert_array_equal(reference_query(250, GAME)(obs), [[0, 0, 0], [0, 1, 1]])
+
+
+def _ppo_rollout(ppo, steps: int, lanes: int, rng):
+    """A rollout of zero rewards on internal states whose t - t0 is 0..200 steps (SHADOW's query
+    PPO, or MultiHead PPO, whose act returns the steering too)."""
+    rollout = ppo.new_rollout(steps)
+    for t in range(steps):
+        obs = rng.uniform(0, 1, (lanes, OBSERVATION_DIM)).astype(np.float32)
+        obs[:, FIELD["elapsed"]] = rng.integers(0, 201, lanes) / GAME.max_steps
+        zeros, starts = np.zeros(lanes), np.full(lanes, t == 0)
+        acted = ppo.act(obs)
+        if len(acted) == 3:
+            q, logp, value = acted
+            rollout.add(obs, q, logp, value, zeros, zeros.astype(bool), zeros.astype(bool), starts)
+        else:
+            _, q, pre, logp, steer_logp, value = acted
+            rollout.add(obs, q, logp, value, zeros, zeros.astype(bool), zeros.astype(bool), starts,
+                        pre_steer=pre, steer_logp=steer_logp)
+    return rollout
+
+
+def test_ppo_imitation_teaches_the_query_policy_the_reference_rule():
+    """ppo.imitation: the loss's distillation term is the BCE to the reference rule on the rollout's
+    observations, and updates on it turn a policy that asks with P 0.05 everywhere into one whose
+    greedy decision asks exactly where the rule does (here where t - t0 >= 100 steps)."""
+    from peecctl.core.agents.ppo import RecurrentPPO
+    from peecctl.core.agents.reference import reference_query
+
+    config = load_config(None, ["agents.pursuer.ppo.imitation=5", "agents.pursuer.hidden_dim=32",
+                                "agents.pursuer.lr=0.003", "agents.pursuer.ppo.entropy_coef=0"])
+    rule = reference_query(config.agents.pursuer.ppo.imitation_period, GAME)
+    rng = np.random.default_rng(0)
+    ppo = RecurrentPPO(OBSERVATION_DIM, config.agents.pursuer, seed=0, lanes=16, reference=rule)
+    first = ppo.update(_ppo_rollout(ppo, 32, 16, rng), np.zeros(16))
+    assert first["imitation"] == pytest.approx(-np.log(0.95) * 0.5 - np.log(0.05) * 0.5, abs=0.15)  # ~half old
+    for _ in range(70):
+        last = ppo.update(_ppo_rollout(ppo, 32, 16, rng), np.zeros(16))
+    assert last["imitation"] < 0.15 * first["imitation"]  # 1.58 -> 0.11 measured
+    ppo.reset_hidden(np.ones(256, bool))  # a fresh memory of 256 lanes
+    test = _ppo_rollout(ppo, 1, 256, np.random.default_rng(1)).obs[0]
+    ppo.reset_hidden(np.ones(256, bool))
+    assert (ppo.decide(test) == rule(test)).mean() >= 0.85
+    plain = RecurrentPPO(OBSERVATION_DIM, config.agents.pursuer, seed=0, lanes=16)  # no reference: the paper's loss
+    assert "imitation" not in plain.update(_ppo_rollout(plain, 8, 16, rng), np.zeros(16))
+
+
+def test_ppo_imitation_teaches_multihead_ppos_query_head_too():
+    from peecctl.core.agents.mhppo import MultiHeadPPO
+    from peecctl.core.agents.reference import reference_query
+
+    config = load_config(None, ["agents.pursuer.ppo.imitation=5", "agents.pursuer.hidden_dim=32",
+                                "agents.pursuer.lr=0.003", "agents.pursuer.ppo.entropy_coef=0", "method.name=mhppo"])
+    rng = np.random.default_rng(0)
+    ppo = MultiHeadPPO(OBSERVATION_DIM, config.agents.pursuer, seed=0, lanes=16, reference=reference_query(100, GAME))
+    first = ppo.update(_ppo_rollout(ppo, 32, 16, rng), np.zeros(16))["imitation"]
+    for _ in range(30):
+        last = ppo.update(_ppo_rollout(ppo, 32, 16, rng), np.zeros(16))["imitation"]
+    assert last < 0.6 * first
+
+
+def test_ppo_imitation_default_and_range_checks():
+    ppo = PEECConfig().agents.pursuer.ppo
+    assert (ppo.imitation, ppo.imitation_period) == (0.0, 100)
+    with pytest.raises(ConfigError, match="imitation"):
+        load_config(None, ["agents.pursuer.ppo.imitation=-0.5"])
+    with pytest.raises(ConfigError, match="imitation_period"):
+        load_config(None, ["agents.pursuer.ppo.imitation_period=0"])
+
+
 # -- whom the learners meet (training.opponents) and the speed-ratio curriculum -----------------
 
 OPPONENTS = ["training.opponents.reference_episodes=8", "training.opponents.reference_fraction=0.25",
@@ -276,7 +352,8 @@ def test_exact_resume_with_every_recipe_field_set(tiny_config):
     fields = [*OPPONENTS, "training.curriculum_episodes=20", "training.curriculum_speed_ratio=1.5",
               "agents.pursuer.features=bearing,distance,shot_probability", "agents.evader.features=bearing,distance",
               "agents.pursuer.ppo.initial_query_probability=0.05", "agents.pursuer.td3.warmup=reference",
-              "agents.evader.td3.warmup=reference", "agents.pursuer.td3.imitation=1"]
+              "agents.evader.td3.warmup=reference", "agents.pursuer.td3.imitation=1",
+              "agents.pursuer.ppo.imitation=1", "agents.pursuer.ppo.imitation_period=20"]
     uninterrupted, first, resumed = resumed_run(tiny_config(*fields, episodes=40), steps=450)
     assert 16 <= first.episodes_done < 40
     assert_same_parameters(uninterrupted.pursuer.navigation.actor, resumed.pursuer.navigation.actor)

@@ -156,6 +156,17 @@ class PPOConfig:
         "weights scaled by 0.01. 0 keeps PyTorch's default initialisation (P near 0.5, as the paper)",
         ge=0, lt=1,
     )
+    imitation: float = _field(
+        0.0,
+        "weight of a distillation term in the PPO loss, imitation * BCE(P(q = 1), q_ref), q_ref the reference query "
+        "rule [t - t0 >= ppo.imitation_period] (ask once the last observation is that many steps old, as the "
+        "scripted pursuer does) on the rollout's observations (kickstarting, Schmitt et al. 2018); 0: the paper's "
+        "PPO (docs/learning.md)",
+        ge=0,
+    )
+    imitation_period: int = _field(
+        100, "steps since the last observation after which the reference query rule of ppo.imitation asks", ge=1
+    )
 
 
 @dataclass

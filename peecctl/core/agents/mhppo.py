@@ -39,7 +39,7 @@ Public API (B lanes, T = ``ppo.rollout_steps``):
 | ``gaussian_entropy(log_std)`` | entropy of N(., exp(log_std)) |
 | ``MultiHeadActor(obs_dim, hidden_dim, memory, log_std_init)`` | ``forward(x (T, B, obs_dim), hidden, episode_starts) -> (logit (T, B), mean (T, B), hidden)``; ``log_std`` parameter () |
 | ``MultiHeadRollout`` | :class:`RolloutBuffer` + ``pre_steer`` (T, B) x and ``steer_logp`` (T, B) log p(u); ``logp`` is log p(q) |
-| ``MultiHeadPPO(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1)`` | a :class:`RecurrentPPO` |
+| ``MultiHeadPPO(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1, reference=None)`` | a :class:`RecurrentPPO`; reference: the query head's ``ppo.imitation`` target |
 | ``.act(obs, deterministic=False) -> (steer, q, pre_steer, logp_q, logp_u, value)`` | obs (B, obs_dim) -> steer (B,) in [-1, 1], q (B,) int64, the rest (B,) float32 |
 | ``.decide(obs) -> (steer, q)`` | deterministic u = tanh(m), q = [logit > 0]; actor only, the critic's memory stays |
 | ``.value(obs)``, ``.reset_hidden(mask)``, ``.new_rollout()``, ``.update(rollout, last_value)`` | as RecurrentPPO; update adds entropy_query, entropy_steer, log_std |
@@ -81,6 +81,7 @@ from peecctl.core.agents.ppo import (
     masked_mean,
     query_decision,
 )
+from peecctl.core.agents.reference import reference_query
 from peecctl.core.agents.replay import EpisodeSequences
 from peecctl.core.config import AgentConfig, PEECConfig
 
@@ -173,8 +174,10 @@ class MultiHeadPPO(RecurrentPPO):
     ``evaluate`` and ``losses`` are overridden.
     """
 
-    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1):
+    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
+                 reference=None):
         self.obs_dim, self.config, self.cfg, self.mh = obs_dim, config, config.ppo, config.mhppo
+        self.reference = reference  # obs -> q_ref of the query head: the target of ppo.imitation
         if self.mh.ratio not in RATIOS:
             raise ValueError(f"mhppo.ratio must be one of {RATIOS}, not {self.mh.ratio!r}")
         self.device = torch.device(device)
@@ -268,13 +271,17 @@ class MultiHeadPPO(RecurrentPPO):
         entropy_steer = gaussian_entropy(self.policy.log_std)
         loss = (policy_loss + self.cfg.value_coef * value_loss
                 - self.cfg.entropy_coef * (entropy_query + entropy_steer))
+        imitation = self.imitation_loss(logits, rollout, seqs, mask)  # ppo.imitation, as SHADOW's query policy
+        out = {} if imitation is None else {"imitation": imitation}
+        if imitation is not None:
+            loss = loss + self.cfg.imitation * imitation
         with torch.no_grad():
             log_ratio = logp_q + logp_u - old_q - old_u  # of the joint policy, in both ratio modes
             approx_kl = masked_mean(torch.exp(log_ratio) - 1.0 - log_ratio, mask)
             clip_fraction = masked_mean(((torch.exp(log_ratio) - 1.0).abs() > self.cfg.clip).float(), mask)
         return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss,
                 "entropy_query": entropy_query, "entropy_steer": entropy_steer, "approx_kl": approx_kl,
-                "clip_fraction": clip_fraction, "log_std": self.policy.log_std.detach()}
+                "clip_fraction": clip_fraction, "log_std": self.policy.log_std.detach(), **out}
 
 
 # -- the player ------------------------------------------------------------------------------------
@@ -295,7 +302,8 @@ class MultiHeadPPOPlayer(LearningPlayer):
             raise ValueError(f"MultiHead PPO is a pursuer, not {role!r}")
         learner_seed, model_seed = learner_seeds(seed, 2)
         super().__init__(role, config, device, model_seed, lanes)
-        self.mhppo = MultiHeadPPO(self.obs_dim, self.agent, device, seed=learner_seed, lanes=lanes)
+        self.mhppo = MultiHeadPPO(self.obs_dim, self.agent, device, seed=learner_seed, lanes=lanes,
+                                  reference=reference_query(self.agent.ppo.imitation_period, config.game))
         self.rollout = self.mhppo.new_rollout() if learning else None
         self._last_act = None  # (q, pre_steer, logp_q, logp_u, value) of the last sampled act
 

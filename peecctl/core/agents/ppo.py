@@ -14,6 +14,11 @@ starting from that initial state or from zeros, and recomputes every step exactl
 did; minibatches are sets of whole sequences, padded, and padding is masked in every loss
 and in the advantage normalisation.
 
+``ppo.imitation = w > 0`` adds w * BCE(P(q = 1), q_ref) over the valid steps to the loss,
+q_ref the reference query rule on the rollout's observations (kickstarting: a teacher's
+distillation term beside PPO's own, Schmitt et al. 2018), so a query policy that starts
+asking almost never meets states where asking is what pays.
+
 Terminated (capture, shot) and truncated (time limit) stay apart up to GAE: a terminated
 step bootstraps nothing, a truncated step bootstraps the value of its final observation
 (``bootstrap_values`` in the rollout, from :meth:`RecurrentPPO.value`), and neither lets the
@@ -23,7 +28,7 @@ Public API (B lanes, T = ``ppo.rollout_steps``):
 
 | call | shapes |
 |---|---|
-| ``RecurrentPPO(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1)`` | |
+| ``RecurrentPPO(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1, reference=None)`` | reference: obs (..., obs_dim) -> q_ref (...), the target of ``ppo.imitation`` |
 | ``act(obs, deterministic=False) -> (q, logp, value)`` | obs (B, obs_dim) -> q (B,) int64, logp (B,), value (B,) float32 |
 | ``value(obs) -> (B,)`` | V of obs from the current memory, which it leaves unchanged |
 | ``reset_hidden(mask)`` | mask (B,) bool: lanes that start a new episode before the next ``act`` (all True with another B: a fresh memory of B lanes) |
@@ -195,8 +200,10 @@ class RecurrentPPO:
     the weights, the sampled queries and the minibatch order; ``lanes`` parallel episodes.
     """
 
-    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1):
+    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
+                 reference=None):
         self.obs_dim, self.config, self.cfg = obs_dim, config, config.ppo
+        self.reference = reference  # obs -> q_ref: the target of ppo.imitation (None: no imitation)
         self.device = torch.device(device)
         init_seed, rng_seed = learner_seeds(seed, 2)
         hidden, memory = config.hidden_dim, config.memory
@@ -312,12 +319,25 @@ class RecurrentPPO:
         value_loss = 0.5 * masked_mean((values - t(returns)) ** 2, mask)
         entropy = masked_mean(bernoulli_entropy(logits), mask)
         loss = policy_loss + self.cfg.value_coef * value_loss - self.cfg.entropy_coef * entropy
+        imitation = self.imitation_loss(logits, rollout, seqs, mask)
+        out = {} if imitation is None else {"imitation": imitation}
+        if imitation is not None:
+            loss = loss + self.cfg.imitation * imitation
         with torch.no_grad():
             log_ratio = logp - old_logp
             approx_kl = masked_mean(torch.exp(log_ratio) - 1.0 - log_ratio, mask)
             clip_fraction = masked_mean(((torch.exp(log_ratio) - 1.0).abs() > self.cfg.clip).float(), mask)
         return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
-                "approx_kl": approx_kl, "clip_fraction": clip_fraction}
+                "approx_kl": approx_kl, "clip_fraction": clip_fraction, **out}
+
+    def imitation_loss(self, logits: torch.Tensor, rollout, seqs: EpisodeSequences,
+                       mask: torch.Tensor) -> torch.Tensor | None:
+        """``ppo.imitation``'s term: the mean BCE over ``mask`` between P(q = 1) = sigmoid(logits) (L, N)
+        and the reference rule's q_ref on the sequences' observations; None without imitation."""
+        if self.cfg.imitation <= 0 or self.reference is None:
+            return None
+        target = torch.as_tensor(self.reference(seqs.take(rollout.obs)), device=self.device)
+        return masked_mean(F.binary_cross_entropy_with_logits(logits, target, reduction="none"), mask)
 
     def normalised_advantages(self, rollout: RolloutBuffer, last_value) -> tuple[np.ndarray, np.ndarray]:
         """GAE, then advantages normalised to mean 0, std 1 over the valid steps only."""

@@ -18,6 +18,7 @@ import numpy as np
 from peecctl.core.agents.scripted import RandomSteeringEvader, ScriptedEvader, ScriptedPursuer
 from peecctl.core.config import GameConfig
 from peecctl.core.errors import UsageError
+from peecctl.core.fields import FIELD
 from peecctl.core.rollout import ScriptedPlayer
 
 #: The query periods k of the scripted reference pursuers (SPEC 4b); 0: never queries.
@@ -112,6 +113,21 @@ def reference_steering(role: str, game: GameConfig | None = None):
     if role == "evader":
         return ScriptedEvader()
     raise ValueError(f"role must be pursuer or evader, not {role!r}")
+
+
+def reference_query(period: int, game: GameConfig | None = None):
+    """``obs (..., obs_dim) -> q_ref (...)`` float: 1 where the last observation of the evader is at
+    least ``period`` steps old (t - t0 >= period), else 0. The scripted pursuer's rule counted from
+    the last observation instead of from t = 0 (the two agree while every query survives, up to
+    one step): the target of ``ppo.imitation``."""
+    max_steps = (game or GameConfig()).max_steps
+    elapsed = FIELD["elapsed"]
+
+    def rule(obs: np.ndarray) -> np.ndarray:
+        steps = np.rint(np.asarray(obs)[..., elapsed] * max_steps)
+        return (steps >= period).astype(np.float32)
+
+    return rule
 
 
 def parse_ks(text: str) -> tuple[int, ...]:
