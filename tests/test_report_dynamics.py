@@ -351,3 +351,20 @@ def test_cli_json_has_dynamics_seeds_and_figures(cli, store_path, tmp_path):
                                                              "no-comm"]
     assert data["dynamics"]["change_point_method"]["min_size"] == PHASE_MIN_POINTS
     assert "## Training dynamics" in out.read_text()
+
+
+def test_runs_that_differ_in_seed_or_threads_only_are_one_configuration():
+    """torch threads and parallel updates say how a run used the machine, not its recipe: the
+    seed groups (and ablations) treat them as the seed; a recipe key still splits a group."""
+    from peecctl.core.report.seeds import seed_groups
+
+    base = {"training.seed": 0, "training.torch_threads": 0, "training.parallel_updates": True,
+            "agents.pursuer.lr": 3e-4}
+    configs = [base, {**base, "training.seed": 1, "training.torch_threads": 1},
+               {**base, "training.seed": 2, "training.parallel_updates": False},
+               {**base, "training.seed": 3, "agents.pursuer.lr": 1e-3}]
+    runs = [{"id": f"r{i}", "method": "shadow", "seed": c["training.seed"]} for i, c in enumerate(configs)]
+    params = {r["id"]: c for r, c in zip(runs, configs, strict=True)}
+    assert seed_groups(runs, params) == [[0, 1, 2], [3]]
+    runs[1]["method"] = "periodic"
+    assert seed_groups(runs, params) == [[0, 2], [1], [3]]

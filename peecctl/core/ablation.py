@@ -28,8 +28,10 @@ SWITCHES: dict[str, tuple[bool, bool]] = {
 }
 #: The reference configuration of an ablation report's tests (the paper's baseline: nobody has the component).
 ABLATION_REFERENCE = "neither"
-#: Config keys that may differ between the runs of one ablation besides its switches.
-FREE_KEYS = ("training.seed",)
+#: Config keys that may differ between the runs of one configuration (an ablation's, besides its
+#: switches, and the report's seed groups): the seed, and how a run used the machine (its torch
+#: threads; running both players' updates at once), which are not part of the recipe.
+FREE_KEYS = ("training.seed", "training.torch_threads", "training.parallel_updates")
 
 
 @dataclass(frozen=True)

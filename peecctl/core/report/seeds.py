@@ -52,7 +52,7 @@ class SeedSummary:
 
 def seed_groups(runs: Sequence[Mapping[str, Any]], params: Mapping[str, Mapping[str, Any]]) -> list[list[int]]:
     """Row indices of runs grouped by configuration: same method and same config but for
-    ``ablation.FREE_KEYS`` (``training.seed``); groups in order of their first run. A run
+    ``ablation.FREE_KEYS`` (the seed, torch threads, parallel updates); groups in order of their first run. A run
     without a stored config is a group of its own."""
     groups: dict[Any, list[int]] = {}
     for i, r in enumerate(runs):
