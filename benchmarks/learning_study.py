@@ -77,8 +77,6 @@ RECIPES = {r.name: r for r in (
     Recipe("default-qimitate1", "default + ppo.imitation 1: the query policy's PPO loss + BCE to the rule 'ask once the "
            "last observation is 100 steps old' (kickstarting)", "quick", ("agents.pursuer.ppo.imitation=1",),
            paper_base=False),
-    Recipe("default-qimitate0.2", "default-qimitate1 with weight 0.2", "quick", ("agents.pursuer.ppo.imitation=0.2",),
-           paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),

@@ -220,14 +220,13 @@ def _ppo_rollout(ppo, steps: int, lanes: int, rng):
         obs = rng.uniform(0, 1, (lanes, OBSERVATION_DIM)).astype(np.float32)
         obs[:, FIELD["elapsed"]] = rng.integers(0, 201, lanes) / GAME.max_steps
         zeros, starts = np.zeros(lanes), np.full(lanes, t == 0)
-        acted = ppo.act(obs)
+        acted, steering = ppo.act(obs), {}
         if len(acted) == 3:
             q, logp, value = acted
-            rollout.add(obs, q, logp, value, zeros, zeros.astype(bool), zeros.astype(bool), starts)
         else:
             _, q, pre, logp, steer_logp, value = acted
-            rollout.add(obs, q, logp, value, zeros, zeros.astype(bool), zeros.astype(bool), starts,
-                        pre_steer=pre, steer_logp=steer_logp)
+            steering = {"pre_steer": pre, "steer_logp": steer_logp}
+        rollout.add(obs, q, logp, value, zeros, zeros.astype(bool), zeros.astype(bool), starts, **steering)
     return rollout
 
 

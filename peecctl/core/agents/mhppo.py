@@ -81,7 +81,6 @@ from peecctl.core.agents.ppo import (
     masked_mean,
     query_decision,
 )
-from peecctl.core.agents.reference import reference_query
 from peecctl.core.agents.replay import EpisodeSequences
 from peecctl.core.config import AgentConfig, PEECConfig
 
@@ -271,17 +270,14 @@ class MultiHeadPPO(RecurrentPPO):
         entropy_steer = gaussian_entropy(self.policy.log_std)
         loss = (policy_loss + self.cfg.value_coef * value_loss
                 - self.cfg.entropy_coef * (entropy_query + entropy_steer))
-        imitation = self.imitation_loss(logits, rollout, seqs, mask)  # ppo.imitation, as SHADOW's query policy
-        out = {} if imitation is None else {"imitation": imitation}
-        if imitation is not None:
-            loss = loss + self.cfg.imitation * imitation
+        loss, imitation = self.with_imitation(loss, logits, rollout, seqs, mask)  # ppo.imitation, as SHADOW's
         with torch.no_grad():
             log_ratio = logp_q + logp_u - old_q - old_u  # of the joint policy, in both ratio modes
             approx_kl = masked_mean(torch.exp(log_ratio) - 1.0 - log_ratio, mask)
             clip_fraction = masked_mean(((torch.exp(log_ratio) - 1.0).abs() > self.cfg.clip).float(), mask)
         return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss,
                 "entropy_query": entropy_query, "entropy_steer": entropy_steer, "approx_kl": approx_kl,
-                "clip_fraction": clip_fraction, "log_std": self.policy.log_std.detach(), **out}
+                "clip_fraction": clip_fraction, "log_std": self.policy.log_std.detach(), **imitation}
 
 
 # -- the player ------------------------------------------------------------------------------------
@@ -303,7 +299,7 @@ class MultiHeadPPOPlayer(LearningPlayer):
         learner_seed, model_seed = learner_seeds(seed, 2)
         super().__init__(role, config, device, model_seed, lanes)
         self.mhppo = MultiHeadPPO(self.obs_dim, self.agent, device, seed=learner_seed, lanes=lanes,
-                                  reference=reference_query(self.agent.ppo.imitation_period, config.game))
+                                  reference=self.reference_query)
         self.rollout = self.mhppo.new_rollout() if learning else None
         self._last_act = None  # (q, pre_steer, logp_q, logp_u, value) of the last sampled act
 

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from peecctl.core.agents.opponent_model import OpponentModel
-from peecctl.core.agents.reference import reference_steering
+from peecctl.core.agents.reference import reference_query, reference_steering
 from peecctl.core.agents.rules import observation_uniforms
 from peecctl.core.config import AgentConfig, PEECConfig
 from peecctl.core.features import observation_dim
@@ -58,6 +58,8 @@ class LearningPlayer:
         # the reference player's steering (SPEC 4b): it guides the warm-up (td3.warmup = reference) and is
         # what td3.imitation pulls SHADOW's navigation towards
         self.reference_steering = reference_steering(role, config.game)
+        # the reference query rule, what ppo.imitation pulls a query policy (SHADOW's, MultiHead PPO's) towards
+        self.reference_query = reference_query(self.agent.ppo.imitation_period, config.game)
         self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
         self.transitions = 0  # valid transitions observed so far (all lanes)
         self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates

@@ -16,8 +16,8 @@ and in the advantage normalisation.
 
 ``ppo.imitation = w > 0`` adds w * BCE(P(q = 1), q_ref) over the valid steps to the loss,
 q_ref the reference query rule on the rollout's observations (kickstarting: a teacher's
-distillation term beside PPO's own, Schmitt et al. 2018), so a query policy that starts
-asking almost never meets states where asking is what pays.
+distillation term beside PPO's own, Schmitt et al. 2018): a query policy that starts near
+"never ask" rarely meets the states where asking pays, and the term points it at them.
 
 Terminated (capture, shot) and truncated (time limit) stay apart up to GAE: a terminated
 step bootstraps nothing, a truncated step bootstraps the value of its final observation
@@ -319,25 +319,24 @@ class RecurrentPPO:
         value_loss = 0.5 * masked_mean((values - t(returns)) ** 2, mask)
         entropy = masked_mean(bernoulli_entropy(logits), mask)
         loss = policy_loss + self.cfg.value_coef * value_loss - self.cfg.entropy_coef * entropy
-        imitation = self.imitation_loss(logits, rollout, seqs, mask)
-        out = {} if imitation is None else {"imitation": imitation}
-        if imitation is not None:
-            loss = loss + self.cfg.imitation * imitation
+        loss, imitation = self.with_imitation(loss, logits, rollout, seqs, mask)
         with torch.no_grad():
             log_ratio = logp - old_logp
             approx_kl = masked_mean(torch.exp(log_ratio) - 1.0 - log_ratio, mask)
             clip_fraction = masked_mean(((torch.exp(log_ratio) - 1.0).abs() > self.cfg.clip).float(), mask)
         return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
-                "approx_kl": approx_kl, "clip_fraction": clip_fraction, **out}
+                "approx_kl": approx_kl, "clip_fraction": clip_fraction, **imitation}
 
-    def imitation_loss(self, logits: torch.Tensor, rollout, seqs: EpisodeSequences,
-                       mask: torch.Tensor) -> torch.Tensor | None:
-        """``ppo.imitation``'s term: the mean BCE over ``mask`` between P(q = 1) = sigmoid(logits) (L, N)
-        and the reference rule's q_ref on the sequences' observations; None without imitation."""
+    def with_imitation(self, loss: torch.Tensor, logits: torch.Tensor, rollout, seqs: EpisodeSequences,
+                       mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """``loss`` + ``ppo.imitation`` x the mean BCE over ``mask`` between P(q = 1) = sigmoid(logits)
+        (L, N) and the reference rule's q_ref on the sequences' observations, and ``{"imitation": BCE}``;
+        ``loss`` unchanged and ``{}`` without imitation (weight 0 or no reference)."""
         if self.cfg.imitation <= 0 or self.reference is None:
-            return None
+            return loss, {}
         target = torch.as_tensor(self.reference(seqs.take(rollout.obs)), device=self.device)
-        return masked_mean(F.binary_cross_entropy_with_logits(logits, target, reduction="none"), mask)
+        bce = masked_mean(F.binary_cross_entropy_with_logits(logits, target, reduction="none"), mask)
+        return loss + self.cfg.imitation * bce, {"imitation": bce}
 
     def normalised_advantages(self, rollout: RolloutBuffer, last_value) -> tuple[np.ndarray, np.ndarray]:
         """GAE, then advantages normalised to mean 0, std 1 over the valid steps only."""

@@ -22,7 +22,6 @@ import numpy as np
 from peecctl.core.agents.networks import learner_seeds
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.agents.ppo import RecurrentPPO
-from peecctl.core.agents.reference import reference_query
 from peecctl.core.agents.replay import SequenceReplay
 from peecctl.core.agents.td3 import RecurrentTD3
 from peecctl.core.config import PEECConfig
@@ -48,7 +47,7 @@ class ShadowPlayer(LearningPlayer):
         self.rollout = None
         if role == "pursuer" and query_rule is None:
             self.query = RecurrentPPO(self.obs_dim, self.agent, device, seed=query_seed, lanes=lanes,
-                                      reference=reference_query(self.agent.ppo.imitation_period, config.game))
+                                      reference=self.reference_query)
             self.rollout = self.query.new_rollout()
         self.td3_updates = 0
         self._last_query = None  # (q, logp, value) of the last act, for PPO's rollout
