@@ -23,6 +23,7 @@ import time
 import numpy as np
 import torch
 
+from peecctl.core.agents.networks import bf16_runs
 from peecctl.core.agents.opponent_model import OpponentModel
 from peecctl.core.agents.ppo import RecurrentPPO
 from peecctl.core.agents.replay import SequenceReplay
@@ -31,6 +32,9 @@ from peecctl.core.agents.td3 import RecurrentTD3
 from peecctl.core.config import AgentConfig, GameConfig
 from peecctl.core.game import CAPTURE, PEECGame
 from peecctl.core.mediator import FIELD, OBSERVATION_DIM, Mediator
+
+#: the update precisions this machine runs (bf16 only where its CPU runs bf16 LSTMs)
+AMPS = ("off", "bf16") if bf16_runs("cpu") else ("off",)
 
 GAME = GameConfig()
 
@@ -87,7 +91,7 @@ def td3_rows(config: AgentConfig, replay, repeats, grid: bool):
     if grid:
         settings += [(16, 8), (24, 8), (32, 8), (48, 16), (64, 16)]
     for seq, burn in settings:
-        for amp in ("off", "bf16"):
+        for amp in AMPS:
             cfg = dataclasses.replace(config, amp=amp, td3=dataclasses.replace(config.td3, sequence_length=seq,
                                                                                burn_in=burn))
             agent = RecurrentTD3(OBSERVATION_DIM, cfg, seed=0)
@@ -118,7 +122,7 @@ def ppo_rollout(agent: RecurrentPPO, rng, steps, lanes, mean_length):
 def ppo_rows(config: AgentConfig, lanes, repeats, mean_length):
     rows = []
     rng = np.random.default_rng(0)
-    for amp in ("off", "bf16"):
+    for amp in AMPS:
         agent = RecurrentPPO(OBSERVATION_DIM, dataclasses.replace(config, amp=amp), seed=0, lanes=lanes)
         rollout = ppo_rollout(agent, rng, config.ppo.rollout_steps, lanes, mean_length)
         last = np.zeros(lanes, np.float32)
@@ -132,7 +136,7 @@ def opponent_model_rows(config: AgentConfig, lanes, repeats, mean_length):
     rows = []
     rng = np.random.default_rng(0)
     steps = config.opponent_model.sequence_length
-    for amp in ("off", "bf16"):
+    for amp in AMPS:
         model = OpponentModel(dataclasses.replace(config, amp=amp), GAME, seed=0, lanes=lanes)
         starts, _, _ = episode_flags(rng, steps, lanes, mean_length)
         inputs = [{"last_observed": rng.uniform(0, 1000, (lanes, 3)), "elapsed": rng.integers(1, 60, lanes) * 1.0,
@@ -290,7 +294,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.learning_check:
         print("| precision | updates | P_win (128 held-out) | mean length | seconds |\n|---|---|---|---|---|")
-        for amp in ("bf16", "off"):
+        for amp in reversed(AMPS):
             r = learning_check(amp, args.hidden, args.memory, args.lr, args.update_every, args.steps, args.seed)
             print(f"| {amp} | {r['updates']} | {r['P_win']:.3f} | {r['mean_length']:.0f} | {r['seconds']:.0f} |",
                   flush=True)
@@ -309,7 +313,7 @@ def main() -> None:
     for name, detail, amp, ms in rows:
         print(f"| {name} | {detail} | {amp} | {ms:.2f} | {ms.best:.2f} |")
 
-    for amp in ("off", "bf16"):
+    for amp in AMPS:
         updates, parts = projection(config, rows, args.lanes, args.episodes, args.mean_length, amp)
         print(f"\nProjection, updates {amp}: {args.episodes} episodes x {args.mean_length} steps, "
               f"B = {args.lanes}, td3.update_every = {config.td3.update_every} "

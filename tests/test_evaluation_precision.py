@@ -1,11 +1,15 @@
-"""Evaluation in bf16 (evaluation.amp, the default) or fp32: sets of their own, same episodes, close numbers."""
+"""Precision (agents.*.amp, evaluation.amp): auto is bf16 where the machine runs bf16 LSTMs and fp32
+elsewhere; bf16 where it cannot run is refused before anything is stored; fp32 evaluation is its own set."""
 
 import numpy as np
 import pytest
 
+from peecctl.core.agents import networks
+from peecctl.core.agents.networks import bf16_runs, precision
 from peecctl.core.errors import UsageError
 from peecctl.core.evaluation import evaluate
 from peecctl.core.methods import build_players
+from peecctl.core.store import Store
 
 
 def policy_state(config):
@@ -13,20 +17,72 @@ def policy_state(config):
     return {"players": {role: p.policy_state_dict() for role, p in players.items()}}
 
 
-def test_bf16_evaluation_is_its_own_set_on_the_same_seeds(tiny_config):
+@pytest.fixture
+def no_bf16(monkeypatch):
+    """A machine whose CPU cannot run bf16 LSTMs (an AVX2-only CPU, like AMD EPYC Milan)."""
+    monkeypatch.setattr(networks, "bf16_runs", lambda device_type: False)
+
+
+def test_auto_is_bf16_exactly_where_the_machine_runs_it(no_bf16):
+    assert precision("auto", "cpu") == "off" and precision("off", "cpu") == "off"
+    with pytest.raises(UsageError, match=r"^evaluation.amp = bf16: this CPU cannot run bf16 LSTMs.*--set "
+                                         r"evaluation.amp=auto\)$"):
+        precision("bf16", "cpu", "evaluation.amp")
+
+
+def test_the_probe_matches_what_an_lstm_under_bf16_autocast_does():
+    import torch
+
+    before = torch.random.get_rng_state()
+    runs = bf16_runs("cpu")
+    assert torch.equal(torch.random.get_rng_state(), before)  # the probe draws from no stream a run uses
+    lstm = torch.nn.LSTM(3, 8)
+    try:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out, _ = lstm(torch.ones(2, 1, 3))
+        worked = out.dtype == torch.bfloat16
+    except RuntimeError:
+        worked = False
+    assert runs == worked
+
+
+def test_the_default_evaluation_is_the_bare_set_and_fp32_its_own_on_the_same_seeds(tiny_config):
     config = tiny_config()
     state = policy_state(config)
-    bf16_id, bf16 = evaluate(config, state, episodes=12)  # the default
+    auto_id, auto = evaluate(config, state, episodes=12)  # the default: auto
     fp32_id, fp32 = evaluate(config, state, episodes=12, overrides=["evaluation.amp=off"])
-    assert bf16_id == "heldout-n12-s20240601" and fp32_id == bf16_id + "+evaluation.amp=off"
-    np.testing.assert_array_equal(fp32["seed"], bf16["seed"])
-    # same start states; the policies' outputs differ only by bf16 rounding
-    assert np.abs(fp32["steering_cost_pursuer"] - bf16["steering_cost_pursuer"]).max() < 0.1
+    assert auto_id == "heldout-n12-s20240601" and fp32_id == auto_id + "+evaluation.amp=off"
+    np.testing.assert_array_equal(fp32["seed"], auto["seed"])
+    if bf16_runs("cpu"):  # same start states; the policies' outputs differ only by bf16 rounding
+        assert np.abs(fp32["steering_cost_pursuer"] - auto["steering_cost_pursuer"]).max() < 0.1
+    else:  # auto is fp32 here: the very same numbers
+        np.testing.assert_array_equal(fp32["steering_cost_pursuer"], auto["steering_cost_pursuer"])
     again_id, again = evaluate(config, state, episodes=12)
-    assert again_id == bf16_id and again["length"].tolist() == bf16["length"].tolist()
+    assert again_id == auto_id and again["length"].tolist() == auto["length"].tolist()
+
+
+def test_auto_evaluates_in_fp32_where_bf16_cannot_run(tiny_config, no_bf16):
+    config = tiny_config()
+    state = policy_state(config)
+    _, auto = evaluate(config, state, episodes=6)
+    _, fp32 = evaluate(config, state, episodes=6, overrides=["evaluation.amp=off"])
+    np.testing.assert_array_equal(auto["steering_cost_pursuer"], fp32["steering_cost_pursuer"])
+    with pytest.raises(UsageError, match="evaluation.amp = bf16"):
+        evaluate(config, state, episodes=6, overrides=["evaluation.amp=bf16"])
+
+
+@pytest.mark.parametrize("key", ["agents.pursuer.amp", "agents.evader.amp", "evaluation.amp"])
+def test_train_refuses_bf16_where_it_cannot_run_and_stores_nothing(cli, tmp_path, no_bf16, key):
+    db = tmp_path / "runs.db"
+    result = cli("--db", db, "train", "shadow", "--profile", "quick", "--episodes", "4", "--set", f"{key}=bf16")
+    assert result.exit_code == 2, result.output
+    assert result.stderr.strip().splitlines() == [
+        f"Error: {key} = bf16: this CPU cannot run bf16 LSTMs (oneDNN needs AVX-512 on a CPU); set {key} to "
+        f"auto or off (--set {key}=auto)"]
+    assert not db.exists() or Store(str(db)).runs().empty
 
 
 def test_an_evaluation_may_not_change_the_learners(tiny_config):
     config = tiny_config()
     with pytest.raises(UsageError, match="evaluation.amp"):
-        evaluate(config, policy_state(config), episodes=2, overrides=["agents.pursuer.lr=1"])
+        evaluate(config, policy_state(config), episodes=2, overrides=["agents.pursuer.amp=off"])

@@ -288,9 +288,11 @@ class AgentConfig:
         ge=0,
     )
     amp: str = _field(
-        "bf16",
-        "autocast precision of the gradient updates: bf16 (AMX on CPU, tensor cores on CUDA) or off (fp32); acting is always fp32",
-        choices=("bf16", "off"),
+        "auto",
+        "autocast precision of the gradient updates: auto (bf16 where this machine runs bf16 LSTMs: AVX-512/AMX "
+        "CPUs, bf16 GPUs; fp32 elsewhere, e.g. AVX2-only CPUs), bf16 (refused where it cannot run) or off (fp32); "
+        "acting is always fp32",
+        choices=("auto", "bf16", "off"),
     )
     td3: TD3Config = _section(TD3Config, "TD3 navigation")
     ppo: PPOConfig = _section(PPOConfig, "PPO query decision (pursuer only)")
@@ -370,10 +372,11 @@ class EvaluationConfig:
         ge=0,
     )
     amp: str = _field(
-        "bf16",
-        "precision of the networks while evaluating: bf16 (autocast; 1.6x faster here, the updates train in bf16 "
-        "too) or off (fp32, as validation acts; the evaluation set id then says +evaluation.amp=off)",
-        choices=("off", "bf16"),
+        "auto",
+        "precision of the networks while evaluating: auto (bf16 autocast where this machine runs bf16 LSTMs, 1.6x "
+        "faster on an AMX CPU; fp32 elsewhere), bf16 (refused where it cannot run) or off (fp32 everywhere, as "
+        "validation acts; the evaluation set id then says +evaluation.amp=off)",
+        choices=("auto", "bf16", "off"),
     )
     query: str = _field(
         "greedy",

@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from peecctl.core.agents.networks import autocast
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.config import PEECConfig, flatten, from_dict, parse_override
 from peecctl.core.errors import UsageError
@@ -79,11 +80,6 @@ def evaluation_set_id(episodes: int, eval_seed: int, run_config: PEECConfig, con
     return ident
 
 
-def acting_precision(device, amp: str):
-    """The autocast context evaluation acts in: bf16 with ``amp == "bf16"``, else fp32."""
-    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=amp == "bf16")
-
-
 def evaluation_seeds(eval_seed: int, episodes: int) -> np.ndarray:
     """The held-out episode seeds: the same for every model evaluated with this seed."""
     return episode_seeds(eval_seed, episodes, EVALUATION)
@@ -114,7 +110,7 @@ def evaluate(run_config: PEECConfig, policy_state: dict, *, episodes: int | None
     config = evaluation_config(run_config, overrides)
     players = load_players(run_config, policy_state, device, query=config.evaluation.query)
     seeds = evaluation_seeds(eval_seed, episodes)
-    with acting_precision(device, config.evaluation.amp):
+    with autocast(device, config.evaluation.amp, "evaluation.amp"):
         records = play_episodes(config, seeds, players["pursuer"], players["evader"], deterministic=True, series=True)
     return evaluation_set_id(episodes, eval_seed, run_config, config), records
 

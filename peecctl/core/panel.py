@@ -187,7 +187,8 @@ def play_with_reference(config: PEECConfig, policy_state: dict | None, pursuer: 
     """One cell with at least one reference player: ``pursuer`` / ``evader`` name a reference
     player, or are None for the learned player of the run whose ``config`` and ``policy_state``
     are given. The game, the rewards and the acting precision are ``config``'s."""
-    from peecctl.core.evaluation import acting_precision, load_players
+    from peecctl.core.agents.networks import autocast
+    from peecctl.core.evaluation import load_players
     from peecctl.core.rollout import play_episodes
 
     learned = load_players(config, policy_state, device) if policy_state is not None else {}
@@ -196,7 +197,7 @@ def play_with_reference(config: PEECConfig, policy_state: dict | None, pursuer: 
         evader_player = reference_player(evader, config.game)
     else:
         evader_player = learned[EVADER]
-    with acting_precision(device, config.evaluation.amp):
+    with autocast(device, config.evaluation.amp, "evaluation.amp"):
         return play_episodes(config, seeds, pursuer_player, evader_player, deterministic=True, series=True)
 
 

@@ -43,6 +43,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from peecctl.core.agents.networks import precision
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.config import PEECConfig
 from peecctl.core.errors import PeecError
@@ -116,6 +117,9 @@ class CoTraining:
         self.config = config
         tc = config.training
         self.device = torch.device(device)
+        for key, amp in (("agents.pursuer.amp", config.agents.pursuer.amp), ("agents.evader.amp", config.agents.evader.amp),
+                         ("evaluation.amp", config.evaluation.amp)):
+            precision(amp, self.device, key)  # bf16 where it cannot run is refused here, before anything is stored
         self.lanes = lanes = min(tc.parallel_episodes, tc.episodes)
         self.players = build_players(config, self.device, tc.seed, lanes)
         for player in self.players.values():

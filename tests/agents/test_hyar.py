@@ -14,6 +14,7 @@ from peecctl.core.config import load_config
 from peecctl.core.serialization import pack, unpack
 from peecctl.core.training import CoTraining, MemorySink
 from tests.conftest import TINY_TRAINING
+from tests.hardware import needs_bf16
 from tests.training_checks import (
     assert_acts_alike,
     assert_same_parameters,
@@ -201,6 +202,7 @@ def test_warm_up_is_uniform_exploration_is_noisy_and_greedy_acting_is_determinis
     assert c.rng.bit_generator.state == state  # greedy acting draws nothing
 
 
+@needs_bf16
 def test_acting_under_an_evaluations_bf16_autocast_stays_close_to_fp32():
     learner = HyARLearner(OBS_DIM, small_config(), seed=0, lanes=64)
     obs = np.random.default_rng(0).uniform(-1, 1, (64, OBS_DIM)).astype(np.float32)

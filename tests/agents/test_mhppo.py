@@ -13,6 +13,7 @@ from peecctl.core.agents.mhppo import (
     gaussian_entropy,
     squashed_gaussian_log_prob,
 )
+from peecctl.core.agents.networks import bf16_runs
 from peecctl.core.agents.ppo import bernoulli_log_prob
 from peecctl.core.agents.replay import split_into_sequences
 from peecctl.core.methods import build_pursuer
@@ -93,9 +94,10 @@ def test_deterministic_act_is_tanh_mean_and_logit_sign_on_the_actor_alone():
         np.testing.assert_allclose(steer, np.tanh(pre), rtol=1e-6)
     assert np.abs(steer_d).max() > 0.99  # saturated, still inside [-1, 1]
     assert all(torch.equal(a, b) for a, b in zip(value_memory, deciding.hidden[1], strict=True))
-    with torch.autocast("cpu", dtype=torch.bfloat16):  # an evaluation with evaluation.amp = bf16
-        steer_bf, q_bf = deciding.decide(obs)
-    assert steer_bf.dtype == np.float32 and (np.abs(steer_bf) <= 1.0).all() and set(np.unique(q_bf)) <= {0, 1}
+    if bf16_runs("cpu"):  # an evaluation in bf16 (evaluation.amp = auto on a CPU that runs bf16 LSTMs)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            steer_bf, q_bf = deciding.decide(obs)
+        assert steer_bf.dtype == np.float32 and (np.abs(steer_bf) <= 1.0).all() and set(np.unique(q_bf)) <= {0, 1}
 
 
 def test_sampled_actions_follow_both_heads_and_store_their_log_probabilities():

@@ -10,6 +10,7 @@ from peecctl.core.agents.pdqn import REPLAY_ACTION_DIM, PDQNPlayer, RecurrentPDQ
 from peecctl.core.agents.replay import SequenceBatch, SequenceReplay
 from peecctl.core.serialization import pack, unpack
 from peecctl.core.training import CoTraining, MemorySink
+from tests.hardware import needs_bf16
 from tests.training_checks import (
     assert_acts_alike,
     assert_same_parameters,
@@ -200,6 +201,7 @@ def test_updates_change_both_networks_and_lower_the_q_loss_on_a_fixed_batch():
     assert agent.q_loss(batch, agent.compute_targets(batch)).item() < 0.5 * before
 
 
+@needs_bf16
 def test_memory_none_and_bf16_learn_through_the_same_interface():
     replay = replay_with_data()
     agent = RecurrentPDQN(OBS_DIM, small_config(memory="none", amp="bf16"), seed=0, lanes=2)

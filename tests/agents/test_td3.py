@@ -9,6 +9,7 @@ from agent_helpers import fill, small_config
 
 from peecctl.core.agents.replay import SequenceReplay
 from peecctl.core.agents.td3 import RecurrentTD3
+from tests.hardware import needs_bf16
 
 OBS_DIM = 6
 
@@ -187,6 +188,7 @@ def test_memory_none_learns_through_the_same_interface():
     assert agent.act(np.zeros((2, OBS_DIM))).shape == (2,)
 
 
+@needs_bf16
 def test_bf16_autocast_update_runs_and_stays_close_to_fp32():
     replay = replay_with_data()
     fp32 = RecurrentTD3(OBS_DIM, small_config(amp="off"), seed=0)

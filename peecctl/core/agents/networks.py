@@ -24,15 +24,19 @@ Public API:
   Linear; the TD3 actor, the PPO policy and value, and the opponent model.
 - :class:`QNet` ``(obs_dim, action_dim, hidden_dim, memory)``: a TD3 critic whose memory reads
   the observations only and whose head reads (memory output, action).
-- :func:`autocast`, :func:`adam`, :func:`learner_seeds`, :func:`build_seeded`: the learners'
-  shared plumbing (update precision, optimiser, seeds).
+- :func:`autocast`, :func:`precision`, :func:`bf16_runs`, :func:`adam`, :func:`learner_seeds`, :func:`build_seeded`: the learners'
+  shared plumbing (update and evaluation precision, optimiser, seeds).
 """
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from torch import nn
+
+from peecctl.core.errors import UsageError
 
 Hidden = tuple[torch.Tensor, torch.Tensor]
 
@@ -202,9 +206,43 @@ def random_discrete(rng: np.random.Generator, count: int, query_probability: flo
     return (rng.random(count) < query_probability).astype(np.int64)
 
 
-def autocast(device: torch.device, amp: str):
-    """The autocast context of an update: bf16 when ``amp == "bf16"``, else a no-op (fp32)."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp == "bf16")
+@functools.cache
+def bf16_runs(device_type: str) -> bool:
+    """Whether this machine runs the networks (LSTM included) under bf16 autocast on ``device_type``.
+
+    CUDA: the GPU supports bf16. CPU: a tiny LSTM forward and backward under autocast works;
+    oneDNN's bf16 LSTM needs AVX-512 (e.g. Sapphire Rapids), and on an AVX2-only CPU (e.g. AMD
+    EPYC Milan) it raises. The probe draws from no random stream the run uses."""
+    if device_type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    try:
+        with torch.random.fork_rng(devices=[]), torch.autocast(device_type, dtype=torch.bfloat16):
+            out, _ = torch.nn.LSTM(2, 4)(torch.zeros(3, 1, 2))
+            out.float().sum().backward()
+    except RuntimeError:
+        return False
+    return True
+
+
+def precision(amp: str, device, key: str = "amp") -> str:
+    """What an ``amp`` setting means on ``device``: ``"bf16"`` or ``"off"`` (fp32).
+
+    ``auto`` (the default) is bf16 where :func:`bf16_runs`, else fp32; ``bf16`` where it cannot
+    run is a usage error (before anything is trained or stored)."""
+    kind = torch.device(device).type
+    if amp == "auto":
+        return "bf16" if bf16_runs(kind) else "off"
+    if amp == "bf16" and not bf16_runs(kind):
+        raise UsageError(f"{key} = bf16: this {kind.upper()} cannot run bf16 LSTMs (oneDNN needs AVX-512 on a "
+                         f"CPU); set {key} to auto or off (--set {key}=auto)")
+    return amp
+
+
+def autocast(device, amp: str, key: str = "amp"):
+    """The autocast context of an update or an evaluation: bf16 where :func:`precision` says
+    so, else a no-op (fp32); ``key`` names the setting in its error."""
+    kind = torch.device(device).type
+    return torch.autocast(kind, dtype=torch.bfloat16, enabled=precision(amp, device, key) == "bf16")
 
 
 def adam(params, lr: float) -> torch.optim.Adam:
