@@ -7,6 +7,16 @@ import pytest
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
+def pytest_collection_modifyitems(items):
+    """The suite runs on one pytest-xdist worker per core (pyproject's addopts); the tests on the
+    one scratch PostgreSQL database (tests/store/conftest.py) run on one worker, one at a time."""
+    for item in items:
+        callspec = getattr(item, "callspec", None)
+        if item.nodeid.startswith("tests/store/test_store_postgres.py") or (
+                callspec is not None and callspec.params.get("backend") == "postgresql"):
+            item.add_marker(pytest.mark.xdist_group("postgresql"))
+
+
 @pytest.fixture
 def cli():
     """Invoke the peecctl CLI in-process; returns click's Result."""
