@@ -24,8 +24,9 @@ Public API:
   Linear; the TD3 actor, the PPO policy and value, and the opponent model.
 - :class:`QNet` ``(obs_dim, action_dim, hidden_dim, memory)``: a TD3 critic whose memory reads
   the observations only and whose head reads (memory output, action).
-- :func:`autocast`, :func:`precision`, :func:`bf16_runs`, :func:`adam`, :func:`learner_seeds`, :func:`build_seeded`: the learners'
-  shared plumbing (update and evaluation precision, optimiser, seeds).
+- :func:`autocast`, :func:`precision`, :func:`bf16_runs`, :func:`adam`, :func:`learner_seeds`,
+  :func:`build_seeded`: the learners' shared plumbing (update and evaluation precision,
+  optimiser, seeds).
 """
 
 from __future__ import annotations
@@ -241,8 +242,8 @@ def precision(amp: str, device, key: str = "amp") -> str:
 def autocast(device, amp: str, key: str = "amp"):
     """The autocast context of an update or an evaluation: bf16 where :func:`precision` says
     so, else a no-op (fp32); ``key`` names the setting in its error."""
-    kind = torch.device(device).type
-    return torch.autocast(kind, dtype=torch.bfloat16, enabled=precision(amp, device, key) == "bf16")
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16,
+                          enabled=precision(amp, device, key) == "bf16")
 
 
 def adam(params, lr: float) -> torch.optim.Adam:
