@@ -25,8 +25,10 @@ from peecctl.core.config import PEECConfig
 from peecctl.core.game import OUTCOME_NAMES, PEECGame, StepInfo
 from peecctl.core.mediator import FIELD, Mediator, OpponentEstimate
 
-#: :func:`play_episodes` drops finished episodes from the batch once half of it has finished,
-#: down to batches of this many lanes (smaller batches cost the networks about the same).
+#: :func:`play_episodes` drops finished episodes from the batch once this share of it has finished
+#: (an eighth: the networks' cost is about proportional to the lanes, the cut costs a few index copies) ...
+COMPACT_FRACTION = 0.125
+#: ... down to batches of this many lanes (smaller batches cost the networks about the same).
 COMPACT_MIN_LANES = 32
 
 
@@ -158,8 +160,8 @@ def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *,
 
     while not game.done.all():
         running = ~game.done
-        if len(lanes) >= 2 * COMPACT_MIN_LANES and running.sum() <= len(lanes) // 2:
-            # half the batch has finished: play on with the running episodes only
+        if len(lanes) >= 2 * COMPACT_MIN_LANES and running.sum() <= len(lanes) * (1 - COMPACT_FRACTION):
+            # an eighth of the batch has finished: play on with the running episodes only
             keep = np.flatnonzero(running)
             outcome[lanes], length[lanes] = game.outcome, game.step_count
             for part in (game, mediator, pursuer, evader):
