@@ -114,6 +114,7 @@ def test_the_paper_profile_holds_the_papers_table_field_by_field():
         for key, value in table.items():
             assert config[f"agents.{player}.{key}"] == value, (player, key)
     assert config["agents.pursuer.ppo.clip"] == 0.2 and config["agents.pursuer.ppo.gae_lambda"] == 0.95
+    assert config["agents.pursuer.ppo.lr"] == 3e-4  # the paper's one learning rate, PPO's too
     assert config["training.episodes"] == 20_000
     assert config["training.validate_every"] == 250 and config["training.validation_episodes"] == 50
     # what the paper leaves open, as it leaves it: no derived features, the default-initialised query

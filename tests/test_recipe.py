@@ -238,7 +238,7 @@ def test_ppo_imitation_teaches_the_query_policy_the_reference_rule():
     from peecctl.core.agents.reference import reference_query
 
     config = load_config(None, ["agents.pursuer.ppo.imitation=5", "agents.pursuer.hidden_dim=32",
-                                "agents.pursuer.lr=0.003", "agents.pursuer.ppo.entropy_coef=0"])
+                                "agents.pursuer.ppo.lr=0.003", "agents.pursuer.ppo.entropy_coef=0"])
     rule = reference_query(config.agents.pursuer.ppo.imitation_period, GAME)
     rng = np.random.default_rng(0)
     ppo = RecurrentPPO(OBSERVATION_DIM, config.agents.pursuer, seed=0, lanes=16, reference=rule)
@@ -260,7 +260,7 @@ def test_ppo_imitation_teaches_multihead_ppos_query_head_too():
     from peecctl.core.agents.reference import reference_query
 
     config = load_config(None, ["agents.pursuer.ppo.imitation=5", "agents.pursuer.hidden_dim=32",
-                                "agents.pursuer.lr=0.003", "agents.pursuer.ppo.entropy_coef=0", "method.name=mhppo"])
+                                "agents.pursuer.ppo.lr=0.003", "agents.pursuer.ppo.entropy_coef=0", "method.name=mhppo"])
     rng = np.random.default_rng(0)
     ppo = MultiHeadPPO(OBSERVATION_DIM, config.agents.pursuer, seed=0, lanes=16, reference=reference_query(100, GAME))
     first = ppo.update(_ppo_rollout(ppo, 32, 16, rng), np.zeros(16))["imitation"]
@@ -276,6 +276,32 @@ def test_ppo_imitation_default_and_range_checks():
         load_config(None, ["agents.pursuer.ppo.imitation=-0.5"])
     with pytest.raises(ConfigError, match="imitation_period"):
         load_config(None, ["agents.pursuer.ppo.imitation_period=0"])
+
+
+def test_ppo_lr_is_the_ppo_optimisers_learning_rate_and_moves_the_query_policy_faster():
+    """ppo.lr: SHADOW's query PPO and MultiHead PPO step with it, the other learners with lr; the same
+    update on the same rollout moves a policy with a 10x ppo.lr further (larger approx_kl next time)."""
+    from peecctl.core.agents.mhppo import MultiHeadPPO
+    from peecctl.core.agents.ppo import RecurrentPPO
+
+    assert PEECConfig().agents.pursuer.ppo.lr == PEECConfig().agents.pursuer.lr == 3e-4
+    with pytest.raises(ConfigError, match="ppo.lr"):
+        load_config(None, ["agents.pursuer.ppo.lr=0"])
+    config = load_config(None, ["agents.pursuer.ppo.lr=0.002", "agents.pursuer.lr=0.0001",
+                                "agents.pursuer.hidden_dim=16", "agents.pursuer.ppo.initial_query_probability=0"])
+    agent = config.agents.pursuer
+    for learner in (RecurrentPPO(OBSERVATION_DIM, agent, lanes=4), MultiHeadPPO(OBSERVATION_DIM, agent, lanes=4)):
+        assert [g["lr"] for g in learner.optimizer.param_groups] == [0.002]
+    moved = {}
+    for lr in (2e-4, 2e-3):
+        tuned = load_config(None, [f"agents.pursuer.ppo.lr={lr}", "agents.pursuer.hidden_dim=16",
+                                   "agents.pursuer.ppo.initial_query_probability=0", "agents.pursuer.ppo.entropy_coef=0"])
+        ppo = RecurrentPPO(OBSERVATION_DIM, tuned.agents.pursuer, seed=0, lanes=8)
+        rollout = _ppo_rollout(ppo, 16, 8, np.random.default_rng(0))
+        rollout.rewards[:] = np.where(rollout.actions == 1, 1.0, -1.0)  # asking pays
+        ppo.update(rollout, np.zeros(8))
+        moved[lr] = ppo.update(rollout, np.zeros(8))["approx_kl"]  # how far the first update moved it
+    assert moved[2e-3] > 10 * moved[2e-4]
 
 
 # -- whom the learners meet (training.opponents) and the speed-ratio curriculum -----------------

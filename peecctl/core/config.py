@@ -40,6 +40,8 @@ EVADER_FEATURES = ("bearing", "distance", "wall_ahead")
 TRAINING_REFERENCE_EVADERS = ("flee", "random-steering")
 
 KNOT = 1852.0 / 3600.0  # m/s
+#: The paper's learning rate (SPEC section 4): every optimiser's unless a learner's own ``lr`` says otherwise.
+LEARNING_RATE = 3e-4
 
 
 def _field(default: Any, doc: str, *, gt=None, ge=None, le=None, lt=None, choices=None, pattern=None):
@@ -141,6 +143,12 @@ class TD3Config:
 class PPOConfig:
     """PPO query-decision learner (pursuer only); the rest chosen in docs/learners.md."""
 
+    lr: float = _field(
+        LEARNING_RATE,
+        "learning rate of the PPO optimiser (SHADOW's query policy and its value network; MultiHead PPO's actor and "
+        "critic); the player's other learners use agents.<player>.lr",
+        gt=0,
+    )
     clip: float = _field(0.2, "policy ratio clip epsilon", gt=0, lt=1)
     gae_lambda: float = _field(0.95, "lambda of generalised advantage estimation", ge=0, le=1)
     rollout_steps: int = _field(128, "steps per lane collected between two PPO updates", ge=1)
@@ -258,7 +266,7 @@ class AgentConfig:
         choices=DERIVED_FEATURE_NAMES,
     )
     hidden_dim: int = _field(256, "hidden width of every network", ge=1)
-    lr: float = _field(3e-4, "learning rate of every optimiser", gt=0)
+    lr: float = _field(LEARNING_RATE, "learning rate of every optimiser but PPO's (ppo.lr)", gt=0)
     gamma: float = _field(0.99, "discount factor", gt=0, le=1)
     batch_size: int = _field(32, "minibatch size (sequences)", ge=1)
     replay_size: int = _field(1_000_000, "replay buffer capacity (transitions)", ge=1)

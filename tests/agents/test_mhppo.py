@@ -157,7 +157,7 @@ def test_the_update_recomputes_both_heads_log_probabilities_across_episode_start
 
 @pytest.mark.parametrize("ratio", ["joint", "separate"])
 def test_updates_change_the_parameters_and_lower_the_loss_on_a_fixed_rollout(ratio):
-    agent = MultiHeadPPO(OBS_DIM, mh_config(ratio, lr=1e-3, ppo={"minibatches": 2}), seed=0, lanes=6)
+    agent = MultiHeadPPO(OBS_DIM, mh_config(ratio, ppo={"lr": 1e-3, "minibatches": 2}), seed=0, lanes=6)
     rewards = np.random.default_rng(7)
     rollout = collect(agent, steps=20, lanes=6, starts_at=[(8, 0), (13, 3)],
                       reward=lambda steer, q: 100.0 * rewards.normal(size=6))  # x reward_scale: order 1
@@ -183,7 +183,7 @@ def test_updates_change_the_parameters_and_lower_the_loss_on_a_fixed_rollout(rat
 
 def test_updates_move_both_heads_towards_the_rewarded_action():
     # One-step episodes paying for querying and for steering right: P(q = 1) and the mean rise.
-    agent = MultiHeadPPO(OBS_DIM, mh_config(lr=3e-3, ppo={"rollout_steps": 16}), seed=0, lanes=8)
+    agent = MultiHeadPPO(OBS_DIM, mh_config(ppo={"lr": 3e-3, "rollout_steps": 16}), seed=0, lanes=8)
     zero = torch.zeros(1, 1, OBS_DIM)
     logit0, mean0, _ = agent.policy(zero)
     obs = np.zeros((8, OBS_DIM), np.float32)

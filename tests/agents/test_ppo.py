@@ -168,7 +168,7 @@ def test_padding_does_not_change_the_loss_or_the_update():
 
 def test_updates_raise_the_probability_of_queries_with_positive_advantage():
     # The query pays (+1) and not querying costs (-1): a few updates make q = 1 more likely.
-    agent = RecurrentPPO(OBS_DIM, small_config(lr=3e-3, ppo={"rollout_steps": 16}), seed=0, lanes=8)
+    agent = RecurrentPPO(OBS_DIM, small_config(ppo={"lr": 3e-3, "rollout_steps": 16}), seed=0, lanes=8)
     obs = np.zeros((8, OBS_DIM), np.float32)
     p_before = torch.sigmoid(agent.policy(torch.zeros(1, 1, OBS_DIM))[0]).item()
     for _ in range(5):

@@ -188,7 +188,7 @@ class MultiHeadPPO(RecurrentPPO):
         self.policy = policy.to(self.device)
         self.value_net = value_net.to(self.device)
         # One Adam over both networks, as RecurrentPPO (per-parameter, so the same as one each).
-        self.optimizer = adam([*self.policy.parameters(), *self.value_net.parameters()], lr=config.lr)
+        self.optimizer = adam([*self.policy.parameters(), *self.value_net.parameters()], lr=config.ppo.lr)
         self.rng = np.random.default_rng(rng_seed)  # sampled actions and minibatch order
         self.updates = 0
         self.hidden = self._zero_hidden(lanes)  # (policy, value) acting memory

@@ -213,7 +213,7 @@ class RecurrentPPO:
         start_near_probability(policy.head[-1], self.cfg.initial_query_probability)
         self.policy = policy.to(self.device)
         self.value_net = value_net.to(self.device)
-        self.optimizer = adam([*self.policy.parameters(), *self.value_net.parameters()], lr=config.lr)
+        self.optimizer = adam([*self.policy.parameters(), *self.value_net.parameters()], lr=config.ppo.lr)
         self.rng = np.random.default_rng(rng_seed)  # sampled queries and minibatch order
         self.updates = 0
         self.hidden = self._zero_hidden(lanes)  # (policy, value) acting memory
