@@ -1,10 +1,16 @@
 """Time ``evaluate`` (the held-out set, one batch) for full-size or trained networks.
 
-    python benchmarks/eval_speed.py [--episodes 500] [--threads 2] [--amp off|bf16] [--hidden 256] [--no-compact]
+    python benchmarks/eval_speed.py [--episodes 500] [--threads 2] [--amp off|bf16] [--hidden 256]
+        [--no-compact | --compact-fraction F] [--floor]
     python benchmarks/eval_speed.py --db runs.db --run RUN      # a trained run's latest checkpoint
 
 Without --run the networks are freshly initialised at the given width; their episodes end
 earlier or later than a trained run's, so the step count is printed with the time.
+
+``--floor`` also prints the time the acting networks' matrix products alone need for the
+episodes played (every episode's steps, no finished lane computed: the ideal compaction),
+at the rate this machine multiplies a (lanes x (in + hidden)) by ((in + hidden) x 4 hidden)
+matrix, measured here, in fp32 (or bf16 under autocast with ``--amp bf16``).
 """
 
 from __future__ import annotations
@@ -29,12 +35,17 @@ def main() -> None:
     parser.add_argument("--run")
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--no-compact", action="store_true", help="keep finished episodes in the batch")
+    parser.add_argument("--compact-fraction", type=float, help="drop finished episodes once this share of the batch "
+                        "has finished (default: rollout.COMPACT_FRACTION)")
+    parser.add_argument("--floor", action="store_true", help="also print the matrix products' floor (see above)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    if args.no_compact:
-        import peecctl.core.rollout as rollout
+    import peecctl.core.rollout as rollout
 
+    if args.no_compact:
         rollout.COMPACT_MIN_LANES = 10**9
+    if args.compact_fraction is not None:
+        rollout.COMPACT_FRACTION = args.compact_fraction
     if args.run:
         from peecctl.core.serialization import unpack
         from peecctl.core.store import Store
@@ -57,6 +68,45 @@ def main() -> None:
               f"{config.agents.pursuer.hidden_dim}: {seconds:.2f} s; steps of the batch {records['length'].max()}, "
               f"mean length {records['length'].mean():.0f}, P_win {(records['outcome'] == 'capture').mean():.3f}, "
               f"P_shot {(records['outcome'] == 'shot').mean():.3f}")
+    if args.floor:
+        flops = flops_per_lane_step(config, state)
+        rate = matmul_rate(args.episodes, config.agents.pursuer.hidden_dim, args.amp)
+        lane_steps = int(records["length"].sum())
+        print(f"floor: {lane_steps} lane-steps x {flops / 1e6:.2f} MFLOP (the acting networks' products) at "
+              f"{rate / 1e9:.0f} GFLOP/s = {lane_steps * flops / rate:.2f} s")
+
+
+def flops_per_lane_step(config, state) -> float:
+    """Multiply-add FLOPs of every acting network for one lane and step: each LSTM's gates
+    2 x 4H x (in + H) and each linear layer 2 x in x out."""
+    players = build_players(config, learning=False)
+    total = 0.0
+    for role, player in players.items():
+        player.load_policy_state_dict(state["players"][role])
+        for name, module in player.modules.items():
+            for net in player.acting_networks[name]:
+                for layer in getattr(module, net).modules():
+                    if isinstance(layer, torch.nn.LSTM):
+                        total += 2 * 4 * layer.hidden_size * (layer.input_size + layer.hidden_size)
+                    elif isinstance(layer, torch.nn.Linear):
+                        total += 2 * layer.in_features * layer.out_features
+    return total
+
+
+def matmul_rate(lanes: int, hidden: int, amp: str, inputs: int = 30, repeat: int = 100, rounds: int = 5) -> float:
+    """FLOP/s of a (lanes x (inputs + hidden)) @ ((inputs + hidden) x 4 hidden) product on this
+    machine: the best of ``rounds`` rounds of ``repeat`` products (the floor is a best case)."""
+    a, b = torch.randn(lanes, inputs + hidden), torch.randn(inputs + hidden, 4 * hidden)
+    best = float("inf")
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp == "bf16"):
+        for _ in range(20):
+            a @ b
+        for _ in range(rounds):
+            tic = time.perf_counter()
+            for _ in range(repeat):
+                a @ b
+            best = min(best, (time.perf_counter() - tic) / repeat)
+    return 2 * lanes * (inputs + hidden) * 4 * hidden / best
 
 
 if __name__ == "__main__":

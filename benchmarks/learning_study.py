@@ -77,6 +77,26 @@ RECIPES = {r.name: r for r in (
     Recipe("default-qimitate1", "default + ppo.imitation 1: the query policy's PPO loss + BCE to the rule 'ask once the "
            "last observation is 100 steps old' (kickstarting)", "quick", ("agents.pursuer.ppo.imitation=1",),
            paper_base=False),
+    Recipe("default-qimitate1-q01", "default-qimitate1 with initial query probability 0.01 (0.05): the last observation "
+           "reaches 100 steps old in 37 % of the stretches between queries at the start (0.6 % at 0.05), so the rule's "
+           "'ask' targets are common",
+           "quick", ("agents.pursuer.ppo.imitation=1", "agents.pursuer.ppo.initial_query_probability=0.01"),
+           paper_base=False),
+    Recipe("default-qimitate5", "default + ppo.imitation 5", "quick", ("agents.pursuer.ppo.imitation=5",),
+           paper_base=False),
+    Recipe("default-qimitate5-q01", "default-qimitate5 with initial query probability 0.01", "quick",
+           ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.initial_query_probability=0.01"), paper_base=False),
+    Recipe("default-qimitate1-p40", "default-qimitate1 with the rule 'ask once the last observation is 40 steps old' "
+           "(ppo.imitation_period 40)", "quick",
+           ("agents.pursuer.ppo.imitation=1", "agents.pursuer.ppo.imitation_period=40"), paper_base=False),
+    Recipe("default-qlr3e-3", "default + the query PPO's own learning rate 3e-3 (ppo.lr; the player's lr 3e-4)",
+           "quick", ("agents.pursuer.ppo.lr=0.003",), paper_base=False),
+    Recipe("default-qimitate5-qlr3e-3", "default-qimitate5 + ppo.lr 3e-3", "quick",
+           ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003"), paper_base=False),
+    Recipe("default-qimitate20-qlr3e-3", "default-qimitate5-qlr3e-3 with ppo.imitation 20", "quick",
+           ("agents.pursuer.ppo.imitation=20", "agents.pursuer.ppo.lr=0.003"), paper_base=False),
+    Recipe("default-qimitate5-qlr3e-3-ent0", "default-qimitate5-qlr3e-3 without the PPO entropy bonus (0.01)", "quick",
+           ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003", NO_ENTROPY), paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),

@@ -1,0 +1,76 @@
+"""P(q = 1) of a run's query policy by the age of its last observation (t - t0), on held-out episodes.
+
+    python benchmarks/query_profile.py --db study.db --run RUN [--evader random-steering] [--episodes 100]
+        [--query greedy|sampled]
+
+Plays ``--episodes`` held-out episodes (evaluation seed 1, not the panel's) of the run's latest
+pursuer against a reference evader (or ``--evader own``: its co-trained evader), deterministic as
+in ``peecctl eval`` (``--query sampled``: q drawn from P(q = 1), as ``--set
+evaluation.query=sampled`` does), and prints the outcome rates and, per band of t - t0, how many
+steps fell there and the query policy's mean and largest P(q = 1). The greedy decision asks where
+P(q = 1) > 0.5, so a policy whose P(q = 1) rises with t - t0 but stays below 0.5 asks during
+training (sampled q) and never in evaluation (docs/learning.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from peecctl.core.agents.reference import REFERENCE_EVADERS, reference_player
+from peecctl.core.config import from_dict
+from peecctl.core.evaluation import evaluation_seeds, load_players
+from peecctl.core.fields import FIELD
+from peecctl.core.rollout import play_episodes
+from peecctl.core.serialization import unpack
+from peecctl.core.store import Store
+from peecctl.core.store.checkpoints import load_checkpoint
+
+BANDS = ((0, 20), (20, 50), (50, 100), (100, 150), (150, 300), (300, 1001))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--db", required=True)
+    parser.add_argument("--run", required=True)
+    parser.add_argument("--evader", default="random-steering", choices=(*REFERENCE_EVADERS, "own"))
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--query", default="greedy", choices=("greedy", "sampled"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    store = Store(args.db)
+    run_id = store.resolve_run(args.run)
+    config = from_dict(store.run(run_id)["config"])
+    players = load_players(config, unpack(load_checkpoint(store, run_id)), query=args.query)
+    pursuer = players["pursuer"]
+    query = pursuer.query
+    elapsed, probability = [], []
+    decide = query.decide
+
+    def recording_decide(obs, uniforms=None):
+        with torch.no_grad():
+            logits, _ = query.policy(torch.as_tensor(np.asarray(obs, np.float32))[None], query.hidden[0])
+        elapsed.append(np.rint(np.asarray(obs)[:, FIELD["elapsed"]] * config.game.max_steps))
+        probability.append(torch.sigmoid(logits[0, :, 0].float()).numpy())
+        return decide(obs, uniforms)
+
+    query.decide = recording_decide
+    evader = players["evader"] if args.evader == "own" else reference_player(args.evader, config.game)
+    with torch.no_grad():
+        records = play_episodes(config, evaluation_seeds(1, args.episodes), pursuer, evader)
+    age, p = np.concatenate(elapsed), np.concatenate(probability)
+    outcome = records["outcome"]
+    print(f"run {args.run} against {args.evader}, {args.episodes} episodes, {args.query} queries: P_win "
+          f"{(outcome == 'capture').mean():.3f}, P_shot {(outcome == 'shot').mean():.3f}, C_ratio "
+          f"{(records['queries'] / records['length']).mean():.4f}")
+    print("| t - t0 (steps) | steps | mean P(q = 1) | largest P(q = 1) |\n|---|---|---|---|")
+    for low, high in BANDS:
+        band = (age >= low) & (age < high)
+        if band.any():
+            print(f"| {low}-{high - 1} | {int(band.sum())} | {p[band].mean():.3f} | {p[band].max():.3f} |")
+
+
+if __name__ == "__main__":
+    main()
