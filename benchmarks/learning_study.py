@@ -52,6 +52,9 @@ HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponen
 #: (parallel_updates as then too; with the study's one torch thread it changes nothing.)
 STUDY_BASE = ("agents.pursuer.td3.warmup_steps=5000", "agents.evader.td3.warmup_steps=5000",
               "training.parallel_updates=true")
+#: Every recipe also gets the quick profile's query fields as they were while the rows were measured
+#: (before 2026-12-18 the profile had neither; today's ``--profile quick`` is ``default-qimitate5-qlr3e-3``).
+QUICK_BEFORE_QUERY = ("agents.pursuer.ppo.imitation=0", "agents.pursuer.ppo.lr=0.0003")
 
 
 @dataclass(frozen=True)
@@ -68,7 +71,8 @@ class Recipe:
 RECIPES = {r.name: r for r in (
     Recipe("quick-paper", "the quick profile with the paper's recipe (no features, P(q) 0.5, uniform warm-up, co-trained "
            "from the start)", "quick", ()),
-    Recipe("default", "today's `--profile quick` as it is (the defaults the study chose: references-imitate-eshaped)",
+    Recipe("default", "`--profile quick` as it was before 2026-12-18 (the defaults the study chose: "
+           "references-imitate-eshaped)",
            "quick", (), paper_base=False),
     Recipe("default-shot900", "default + the pursuer's learners see -1,000 when shot (SPEC's -100 plus shot_penalty "
            "900; payoffs keep -100)", "quick", ("agents.pursuer.shot_penalty=900",), paper_base=False),
@@ -151,7 +155,7 @@ def recipe_config(recipe: Recipe, seed: int):
     base = load_config(profile_file("paper")) if recipe.paper_base else None
     if recipe.profile:
         base = load_config(profile_file(recipe.profile), base=base)
-    overrides = [*(STUDY_BASE if recipe.paper_base else ()), *recipe.overrides]
+    overrides = [*(STUDY_BASE if recipe.paper_base else ()), *QUICK_BEFORE_QUERY, *recipe.overrides]
     return load_config(None, [*overrides, f"training.seed={seed}", "training.episodes=1000000",
                               "training.torch_threads=1"], base=base)
 
