@@ -90,9 +90,6 @@ RECIPES = {r.name: r for r in (
            paper_base=False),
     Recipe("default-qimitate5-q01", "default-qimitate5 with initial query probability 0.01", "quick",
            ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.initial_query_probability=0.01"), paper_base=False),
-    Recipe("default-qimitate1-p40", "default-qimitate1 with the rule 'ask once the last observation is 40 steps old' "
-           "(ppo.imitation_period 40)", "quick",
-           ("agents.pursuer.ppo.imitation=1", "agents.pursuer.ppo.imitation_period=40"), paper_base=False),
     Recipe("default-qlr3e-3", "default + the query PPO's own learning rate 3e-3 (ppo.lr; the player's lr 3e-4)",
            "quick", ("agents.pursuer.ppo.lr=0.003",), paper_base=False),
     Recipe("default-qimitate5-qlr3e-3", "default-qimitate5 + ppo.lr 3e-3", "quick",
