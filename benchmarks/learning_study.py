@@ -55,6 +55,8 @@ STUDY_BASE = ("agents.pursuer.td3.warmup_steps=5000", "agents.evader.td3.warmup_
 #: Every recipe also gets the quick profile's query fields as they were while the rows were measured
 #: (before 2026-12-18 the profile had neither; today's ``--profile quick`` is ``default-qimitate5-qlr3e-3``).
 QUICK_BEFORE_QUERY = ("agents.pursuer.ppo.imitation=0", "agents.pursuer.ppo.lr=0.0003")
+#: ... and back to today's quick profile's query fields, for the recipes measured since.
+QUICK_QUERY = ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003")
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,11 @@ RECIPES = {r.name: r for r in (
            ("agents.pursuer.ppo.imitation=20", "agents.pursuer.ppo.lr=0.003"), paper_base=False),
     Recipe("default-qimitate5-qlr3e-3-ent0", "default-qimitate5-qlr3e-3 without the PPO entropy bonus (0.01)", "quick",
            ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003", NO_ENTROPY), paper_base=False),
+    Recipe("quick-reach", "today's `--profile quick` (default-qimitate5-qlr3e-3) + the pursuer's derived feature "
+           "evader_reach (v_e (t - t0) / W: the observation's age in a unit 0.8 to 31 times finer than (t - t0) / T, by the evader's speed)",
+           "quick", (QUICK_QUERY + (FEATURES_P + ",evader_reach",)), paper_base=False),
+    Recipe("quick-reach-both", "quick-reach + evader_reach for the evader too", "quick",
+           (QUICK_QUERY + (FEATURES_P + ",evader_reach", FEATURES_E + ",evader_reach")), paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),

@@ -29,6 +29,18 @@ def _obs(x, y, psi, est_x, est_y, r_sh_m=50.0, opp_psi=0.0):
 ALL = ("bearing", "distance", "shot_probability", "opponent_heading", "wall_ahead")
 
 
+def test_evader_reach_is_the_evaders_speed_times_the_observations_age_over_w_at_most_2():
+    obs = _obs(0.5, 0.5, 0.0, 0.5, 0.5)
+    obs[0, FIELD["elapsed"]], obs[0, FIELD["evader_speed"]] = 0.05, 2.0  # 50 s since the observation, rho 2
+    reach = derived_features(obs, ["evader_reach"], GAME)[0, 0]
+    assert reach == pytest.approx(2.0 * GAME.reference_speed * 50.0 / 1000.0, rel=1e-6)  # 0.7717: 772 m
+    obs[0, FIELD["elapsed"]], obs[0, FIELD["evader_speed"]] = 1.0, 4.0  # 30.9 W: clipped
+    assert derived_features(obs, ["evader_reach"], GAME)[0, 0] == 2.0
+    obs[0, FIELD["elapsed"]] = 0.0  # just observed
+    assert derived_features(obs, ["evader_reach"], GAME)[0, 0] == 0.0
+    assert feature_columns(["evader_reach", "wall_ahead"]) == ("wall_ahead", "evader_reach")
+
+
 def test_derived_features_match_hand_values():
     # heading east, the estimate 100 m to the north: bearing +90 deg (on the left), r_sh 50 m, opponent heading west
     f = derived_features(_obs(0.5, 0.5, 0.0, 0.5, 0.6, r_sh_m=50.0, opp_psi=np.pi), ALL, GAME)[0]

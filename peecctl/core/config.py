@@ -32,7 +32,7 @@ Range = tuple[float, float]
 Names = tuple[str, ...]  # a list of names, each one of the field's choices (TOML array or "a,b")
 
 #: The derived features a player's internal state may carry (SPEC section 3; peecctl/core/features.py).
-DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading", "wall_ahead")
+DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading", "wall_ahead", "evader_reach")
 #: Each player's default derived features (the learning study, docs/learning.md); AgentConfig's own default is none.
 PURSUER_FEATURES = ("bearing", "distance", "shot_probability", "wall_ahead")
 EVADER_FEATURES = ("bearing", "distance", "wall_ahead")

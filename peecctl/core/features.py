@@ -12,6 +12,7 @@ row and the map size only, so a feature never carries information the player doe
 | ``shot_probability`` | 1 | 2^(-d / r_sh) with d the distance to the estimate: the chance that a query now is shot, were the estimate right |
 | ``opponent_heading`` | 2 | cos, sin of the opponent's last observed heading relative to the player's heading |
 | ``wall_ahead`` | 1 | the distance to the map's edge straight ahead along the player's heading / W (at most sqrt 2) |
+| ``evader_reach`` | 1 | v_e (t - t0) / W, at most 2: how far the evader may be from where it was last observed (for the pursuer, how lost the evader may be; for the evader, how lost its pursuer is) |
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ import numpy as np
 from peecctl.core.config import GameConfig
 from peecctl.core.fields import FIELD, OBSERVATION_DIM
 
+#: evader_reach is clipped to this (like sigma: beyond the map's diagonal it says nothing more).
+REACH_MAX = 2.0
 #: Every derived feature and its column names, in the order they are appended.
 DERIVED_FEATURES: dict[str, tuple[str, ...]] = {
     "bearing": ("bearing_cos", "bearing_sin"),
@@ -30,11 +33,13 @@ DERIVED_FEATURES: dict[str, tuple[str, ...]] = {
     "shot_probability": ("shot_probability",),
     "opponent_heading": ("opponent_heading_cos", "opponent_heading_sin"),
     "wall_ahead": ("wall_ahead",),
+    "evader_reach": ("evader_reach",),
 }
 #: Lower and upper bound of each column (for a Gymnasium Box).
 COLUMN_BOUNDS = {"bearing_cos": (-1.0, 1.0), "bearing_sin": (-1.0, 1.0), "distance": (0.0, 2.0),
                  "shot_probability": (0.0, 1.0), "opponent_heading_cos": (-1.0, 1.0),
-                 "opponent_heading_sin": (-1.0, 1.0), "wall_ahead": (0.0, float(np.sqrt(2.0)))}
+                 "opponent_heading_sin": (-1.0, 1.0), "wall_ahead": (0.0, float(np.sqrt(2.0))),
+                 "evader_reach": (0.0, REACH_MAX)}
 
 
 def ordered(features: Sequence[str]) -> tuple[str, ...]:
@@ -83,6 +88,10 @@ def derived_features(obs: np.ndarray, features: Sequence[str], game: GameConfig)
             out[:, column + 1] = os_ * cos_psi - oc * sin_psi   # sin(psi_o - psi)
         elif name == "wall_ahead":
             out[:, column] = _wall_ahead(obs, cos_psi, sin_psi, width, height) / width
+        elif name == "evader_reach":
+            seconds = obs[:, FIELD["elapsed"]].astype(np.float64) * game.horizon  # t - t0
+            speed = obs[:, FIELD["evader_speed"]].astype(np.float64) * game.reference_speed  # v_e
+            out[:, column] = np.minimum(speed * seconds / width, REACH_MAX)
         column += len(DERIVED_FEATURES[name])
     return out
 
