@@ -47,14 +47,11 @@ def main() -> None:
     if args.compact_fraction is not None:
         rollout.COMPACT_FRACTION = args.compact_fraction
     if args.run:
-        from peecctl.core.serialization import unpack
+        from peecctl.core.evaluation import stored_policy
         from peecctl.core.store import Store
-        from peecctl.core.store.checkpoints import load_checkpoint
 
         store = Store(args.db)
-        run_id = store.resolve_run(args.run)
-        config = from_dict(store.run(run_id)["config"])
-        state = unpack(load_checkpoint(store, run_id))
+        config, state = stored_policy(store, store.resolve_run(args.run))
     else:
         config = load_config(None, [f"agents.{p}.hidden_dim={args.hidden}" for p in ("pursuer", "evader")])
         players = build_players(config, learning=False)

@@ -43,6 +43,7 @@ INFO_30 = "agents.pursuer.information_shaping=30"
 IMITATE_P = "agents.pursuer.td3.imitation=0.4"
 IMITATE_P2 = "agents.pursuer.td3.imitation=2"
 SHAPING_E = "agents.evader.distance_shaping=300"
+TANH = "agents.pursuer.ppo.activation=tanh"
 HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponents.reference_fraction=0.5"]
 
 
@@ -105,6 +106,11 @@ RECIPES = {r.name: r for r in (
            "quick", (QUICK_QUERY + (FEATURES_P + ",evader_reach",)), paper_base=False),
     Recipe("quick-reach-both", "quick-reach + evader_reach for the evader too", "quick",
            (QUICK_QUERY + (FEATURES_P + ",evader_reach", FEATURES_E + ",evader_reach")), paper_base=False),
+    Recipe("quick-tanh", "today's `--profile quick` with tanh in place of ReLU in the query policy's and its value "
+           "network's heads (ppo.activation): in 2 of 3 quick-reach seeds every ReLU unit of the policy head had died, "
+           "a constant P(q = 1)", "quick", (*QUICK_QUERY, TANH), paper_base=False),
+    Recipe("quick-reach-tanh", "quick-reach + ppo.activation tanh", "quick",
+           (*QUICK_QUERY, FEATURES_P + ",evader_reach", TANH), paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),

@@ -20,13 +20,10 @@ import numpy as np
 import torch
 
 from peecctl.core.agents.reference import REFERENCE_EVADERS, reference_player
-from peecctl.core.config import from_dict
-from peecctl.core.evaluation import evaluation_seeds, load_players
+from peecctl.core.evaluation import evaluation_seeds, load_players, stored_policy
 from peecctl.core.fields import FIELD
 from peecctl.core.rollout import play_episodes
-from peecctl.core.serialization import unpack
 from peecctl.core.store import Store
-from peecctl.core.store.checkpoints import load_checkpoint
 
 BANDS = ((0, 20), (20, 50), (50, 100), (100, 150), (150, 300), (300, 1001))
 
@@ -42,8 +39,8 @@ def main() -> None:
     torch.set_num_threads(1)
     store = Store(args.db)
     run_id = store.resolve_run(args.run)
-    config = from_dict(store.run(run_id)["config"])
-    players = load_players(config, unpack(load_checkpoint(store, run_id)), query=args.query)
+    config, state = stored_policy(store, run_id)
+    players = load_players(config, state, query=args.query)
     pursuer = players["pursuer"]
     query = pursuer.query
     elapsed, probability = [], []

@@ -8,7 +8,6 @@ from typing import Annotated
 import typer
 
 from peecctl.commands._common import JsonFlag, SetOverrides, open_store, print_json, render
-from peecctl.core.config import from_dict
 from peecctl.core.errors import UsageError
 from peecctl.core.metrics import METRIC_NAMES
 
@@ -70,18 +69,14 @@ def evaluate_run(
 def _evaluate_one(store, run_id: str, episodes, eval_seed, overrides, checkpoint: str, device: str):
     """Evaluate one run and store its records; returns (summary, metrics)."""
     from peecctl.commands.train import set_threads
-    from peecctl.core.evaluation import choose_checkpoint, evaluate
+    from peecctl.core.evaluation import choose_checkpoint, evaluate, stored_policy
     from peecctl.core.methods import method_label
     from peecctl.core.metrics import compute_metrics
-    from peecctl.core.serialization import unpack
-    from peecctl.core.store.checkpoints import load_checkpoint
 
-    info = store.run(run_id)
-    config = from_dict(info["config"])
-    set_threads(config)
     checkpoints = store.artifacts(run_id, kind="checkpoint")
     step = choose_checkpoint(checkpoints, store.metrics(run_id, key="validation/P_win"), checkpoint)
-    state = unpack(load_checkpoint(store, run_id, step=step))
+    config, state = stored_policy(store, run_id, step)
+    set_threads(config)
     tic = time.perf_counter()
     eval_set, records = evaluate(config, state, episodes=episodes, eval_seed=eval_seed, overrides=overrides,
                                  device=device)

@@ -31,6 +31,8 @@ from peecctl.core.errors import ConfigError
 Range = tuple[float, float]
 Names = tuple[str, ...]  # a list of names, each one of the field's choices (TOML array or "a,b")
 
+#: The nonlinearities a PPO learner's networks may use (``ppo.activation``; peecctl/core/agents/networks.py).
+ACTIVATION_NAMES = ("relu", "tanh")
 #: The derived features a player's internal state may carry (SPEC section 3; peecctl/core/features.py).
 DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading", "wall_ahead", "evader_reach")
 #: Each player's default derived features (the learning study, docs/learning.md); AgentConfig's own default is none.
@@ -157,6 +159,13 @@ class PPOConfig:
     entropy_coef: float = _field(0.01, "weight of the Bernoulli entropy bonus", ge=0)
     value_coef: float = _field(0.5, "weight of the value loss", ge=0)
     max_grad_norm: float = _field(0.5, "gradient norm clip, per network (policy, value)", gt=0)
+    activation: str = _field(
+        "relu",
+        "nonlinearity between the two linear layers after the memory in the PPO policy and value networks (SHADOW's "
+        "query policy, MultiHead PPO): relu (the other learners' too) or tanh (SB3's and CleanRL's PPO default; a "
+        "ReLU layer whose every unit died leaves a constant P(q = 1), docs/learning.md)",
+        choices=ACTIVATION_NAMES,
+    )
     initial_query_probability: float = _field(
         0.05,
         "P(q = 1) the query policy starts at in every state (SHADOW's PPO, MultiHead PPO's query head; P-DQN and "

@@ -153,19 +153,25 @@ def choose_checkpoint(checkpoints: pd.DataFrame, curve: pd.DataFrame, which: str
     return step
 
 
+def stored_policy(store, run_id: str, step: int | None = None) -> tuple[PEECConfig, dict]:
+    """A stored run's config and the policy state of its checkpoint after ``step`` training
+    episodes (None: the latest), verified by sha256: what every evaluation of a run loads."""
+    from peecctl.core.serialization import unpack
+    from peecctl.core.store.checkpoints import load_checkpoint
+
+    return from_dict(store.run(run_id)["config"]), unpack(load_checkpoint(store, run_id, step=step))
+
+
 def replay_trajectories(store, run_id: str, episodes: pd.DataFrame) -> list:
     """The report's example trajectories: ``episodes`` (stored records of ``run_id``) replayed
     with the run's latest policies. Episodes of a ``+checkpoint=N`` evaluation set replay with that checkpoint."""
     from peecctl.core.report import Trajectory
-    from peecctl.core.serialization import unpack
-    from peecctl.core.store.checkpoints import load_checkpoint
 
-    config = from_dict(store.run(run_id)["config"])
     eval_set = str(episodes["eval_set"].iloc[0]) if "eval_set" in episodes and len(episodes) else ""
     step = int(eval_set.rsplit("+checkpoint=", 1)[1]) if "+checkpoint=" in eval_set else None
     query = "sampled" if "+evaluation.query=sampled" in eval_set else "greedy"
+    config, state = stored_policy(store, run_id, step)
     config = from_dict({"evaluation": {"query": query}}, config)
-    state = unpack(load_checkpoint(store, run_id, step=step))
     played = replay_positions(config, state, episodes.reset_index(drop=True))
     return [Trajectory(pursuer_xy=row["pursuer_xy"], evader_xy=row["evader_xy"],
                        query_steps=[t + 1 for t in row["query_steps"]], outcome=row["outcome"], seed=int(row["seed"]))

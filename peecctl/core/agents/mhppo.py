@@ -63,6 +63,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from peecctl.core.agents.networks import (
+    ACTIVATIONS,
     MemoryCore,
     SequenceNet,
     adam,
@@ -107,17 +108,18 @@ def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
 
 
 class MultiHeadActor(nn.Module):
-    """Memory core -> ``Linear(hidden, hidden)`` + ReLU -> a query head and a steering head.
+    """Memory core -> ``Linear(hidden, hidden)`` + ReLU (or tanh: ``activation``) -> a query head and a steering head.
 
     ``forward(x (T, B, obs_dim), hidden, episode_starts) -> (logit (T, B), mean (T, B), hidden)``:
     the logit of P(q = 1) and the mean of the pre-squash steering; ``log_std`` () the
     state-independent log standard deviation of the steering.
     """
 
-    def __init__(self, obs_dim: int, hidden_dim: int, memory: str = "lstm", log_std_init: float = -0.5):
+    def __init__(self, obs_dim: int, hidden_dim: int, memory: str = "lstm", log_std_init: float = -0.5,
+                 activation: str = "relu"):
         super().__init__()
         self.memory = MemoryCore(obs_dim, hidden_dim, memory)
-        self.trunk = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.ReLU())
+        self.trunk = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), ACTIVATIONS[activation]())
         self.query_head = nn.Linear(hidden_dim, 1)
         self.steer_head = nn.Linear(hidden_dim, 1)
         self.log_std = nn.Parameter(torch.tensor(float(log_std_init)))
@@ -182,8 +184,10 @@ class MultiHeadPPO(RecurrentPPO):
         self.device = torch.device(device)
         init_seed, rng_seed = learner_seeds(seed, 2)
         hidden, memory = config.hidden_dim, config.memory
+        activation = self.cfg.activation
         policy, value_net = build_seeded(init_seed, lambda: (
-            MultiHeadActor(obs_dim, hidden, memory, self.mh.log_std_init), SequenceNet(obs_dim, hidden, 1, memory)))
+            MultiHeadActor(obs_dim, hidden, memory, self.mh.log_std_init, activation),
+            SequenceNet(obs_dim, hidden, 1, memory, activation)))
         start_near_probability(policy.query_head, self.cfg.initial_query_probability)
         self.policy = policy.to(self.device)
         self.value_net = value_net.to(self.device)

@@ -20,8 +20,8 @@ Public API:
   episode_starts=None) -> (out, hidden)``, ``initial_state(batch, device) -> hidden``.
 - :func:`reset_lanes` ``(hidden, mask (B,) bool) -> hidden``: zero the lanes that start anew.
 - :func:`select_lanes` ``(hidden, index) -> hidden``: the state of some lanes.
-- :class:`SequenceNet` ``(in_dim, hidden_dim, out_dim, memory)``: memory -> Linear+ReLU ->
-  Linear; the TD3 actor, the PPO policy and value, and the opponent model.
+- :class:`SequenceNet` ``(in_dim, hidden_dim, out_dim, memory, activation="relu")``: memory ->
+  Linear+ReLU (or tanh) -> Linear; the TD3 actor, the PPO policy and value, and the opponent model.
 - :class:`QNet` ``(obs_dim, action_dim, hidden_dim, memory)``: a TD3 critic whose memory reads
   the observations only and whose head reads (memory output, action).
 - :func:`autocast`, :func:`precision`, :func:`bf16_runs`, :func:`adam`, :func:`learner_seeds`,
@@ -42,6 +42,8 @@ from peecctl.core.errors import UsageError
 Hidden = tuple[torch.Tensor, torch.Tensor]
 
 MEMORIES = ("lstm", "none")
+#: The nonlinearity between a head's two linear layers (``ppo.activation`` picks the PPO learners').
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 
 def reset_lanes(hidden: Hidden, mask: torch.Tensor) -> Hidden:
@@ -137,16 +139,17 @@ class MemoryCore(nn.Module):
 
 
 class SequenceNet(nn.Module):
-    """Memory core, then ``Linear(hidden, hidden)`` + ReLU, then ``Linear(hidden, out_dim)``.
+    """Memory core, then ``Linear(hidden, hidden)`` + ReLU (or tanh: ``activation``), then ``Linear(hidden, out_dim)``.
 
     ``forward(x (T, B, in_dim), hidden, episode_starts) -> (out (T, B, out_dim), hidden)``;
     raw outputs (the learner applies tanh, softplus, or reads logits).
     """
 
-    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, memory: str = "lstm"):
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, memory: str = "lstm", activation: str = "relu"):
         super().__init__()
         self.memory = MemoryCore(in_dim, hidden_dim, memory)
-        self.head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim))
+        self.head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), ACTIVATIONS[activation](),
+                                  nn.Linear(hidden_dim, out_dim))
 
     def initial_state(self, batch: int, device=None) -> Hidden:
         return self.memory.initial_state(batch, device)

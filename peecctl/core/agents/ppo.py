@@ -207,9 +207,9 @@ class RecurrentPPO:
         self.device = torch.device(device)
         init_seed, rng_seed = learner_seeds(seed, 2)
         hidden, memory = config.hidden_dim, config.memory
-        policy, value_net = build_seeded(
-            init_seed, lambda: (SequenceNet(obs_dim, hidden, 1, memory), SequenceNet(obs_dim, hidden, 1, memory))
-        )
+        activation = self.cfg.activation
+        policy, value_net = build_seeded(init_seed, lambda: (SequenceNet(obs_dim, hidden, 1, memory, activation),
+                                                             SequenceNet(obs_dim, hidden, 1, memory, activation)))
         start_near_probability(policy.head[-1], self.cfg.initial_query_probability)
         self.policy = policy.to(self.device)
         self.value_net = value_net.to(self.device)
