@@ -44,6 +44,7 @@ IMITATE_P = "agents.pursuer.td3.imitation=0.4"
 IMITATE_P2 = "agents.pursuer.td3.imitation=2"
 SHAPING_E = "agents.evader.distance_shaping=300"
 TANH = "agents.pursuer.ppo.activation=tanh"
+BALANCE = "agents.pursuer.ppo.imitation_balance=true"
 HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponents.reference_fraction=0.5"]
 
 
@@ -111,6 +112,11 @@ RECIPES = {r.name: r for r in (
            "a constant P(q = 1)", "quick", (*QUICK_QUERY, TANH), paper_base=False),
     Recipe("quick-reach-tanh", "quick-reach + ppo.activation tanh", "quick",
            (*QUICK_QUERY, FEATURES_P + ",evader_reach", TANH), paper_base=False),
+    Recipe("quick-balanced", "today's `--profile quick` with class-balanced imitation (ppo.imitation_balance): the "
+           "rule's rare 'ask' targets weigh as much as its 'wait' targets; the tanh and ReLU rows collapsed to one "
+           "P(q = 1) near the 'ask' targets' rate", "quick", (*QUICK_QUERY, BALANCE), paper_base=False),
+    Recipe("quick-reach-balanced", "quick-reach + ppo.imitation_balance", "quick",
+           (*QUICK_QUERY, FEATURES_P + ",evader_reach", BALANCE), paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),

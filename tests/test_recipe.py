@@ -110,6 +110,30 @@ def test_players_act_on_the_wider_internal_state(tiny_config):
     assert trainer.pursuer.td3_updates > 0
 
 
+def test_ppo_activation_is_the_query_policys_nonlinearity_and_tanh_still_learns_where_every_relu_is_dead():
+    assert PEECConfig().agents.pursuer.ppo.activation == "relu"  # the default
+    with pytest.raises(ConfigError, match="activation"):
+        load_config(None, ["agents.pursuer.ppo.activation=gelu"])
+    gradient = {}
+    for activation in ("relu", "tanh"):
+        config = load_config(None, ["agents.pursuer.hidden_dim=16", f"agents.pursuer.ppo.activation={activation}"])
+        query = build_players(config)["pursuer"].query
+        obs = torch.as_tensor(np.random.default_rng(2).random((50, 1, query.obs_dim)), dtype=torch.float32)
+        kind = torch.nn.ReLU if activation == "relu" else torch.nn.Tanh
+        assert isinstance(query.policy.head[1], kind) and isinstance(query.value_net.head[1], kind)
+        # |LSTM output| < 1 and |weights| <= 1/4 (PyTorch's init, 16 inputs): every unit's input is below -1
+        with torch.no_grad():
+            query.policy.head[0].bias.fill_(-5.0)
+        logits, _ = query.policy(obs)
+        logits.sum().backward()
+        gradient[activation] = float(query.policy.head[0].weight.grad.abs().sum())
+    # dead ReLUs pass no gradient, so P(q = 1) stays one number for every state for good; tanh units recover
+    assert gradient["relu"] == 0.0 and gradient["tanh"] > 0.0
+    mhppo = load_config(None, ["agents.pursuer.hidden_dim=16", "agents.pursuer.ppo.activation=tanh", "method.name=mhppo"])
+    learner = build_players(mhppo)["pursuer"].mhppo
+    assert isinstance(learner.policy.trunk[1], torch.nn.Tanh) and isinstance(learner.value_net.head[1], torch.nn.Tanh)
+
+
 def _query_rate(config, lanes=4000) -> float:
     player = build_players(config, lanes=lanes)["pursuer"]
     player.explore = True
@@ -390,7 +414,8 @@ def test_exact_resume_with_every_recipe_field_set(tiny_config):
               "agents.pursuer.features=bearing,distance,shot_probability", "agents.evader.features=bearing,distance",
               "agents.pursuer.ppo.initial_query_probability=0.05", "agents.pursuer.td3.warmup=reference",
               "agents.evader.td3.warmup=reference", "agents.pursuer.td3.imitation=1",
-              "agents.pursuer.ppo.imitation=1", "agents.pursuer.ppo.imitation_period=20"]
+              "agents.pursuer.ppo.imitation=1", "agents.pursuer.ppo.imitation_period=20",
+              "agents.pursuer.ppo.activation=tanh", "agents.pursuer.features=bearing,evader_reach"]
     uninterrupted, first, resumed = resumed_run(tiny_config(*fields, episodes=40), steps=450)
     assert 16 <= first.episodes_done < 40
     assert_same_parameters(uninterrupted.pursuer.navigation.actor, resumed.pursuer.navigation.actor)

@@ -184,6 +184,12 @@ class PPOConfig:
     imitation_period: int = _field(
         100, "steps since the last observation after which the reference query rule of ppo.imitation asks", ge=1
     )
+    imitation_balance: bool = _field(
+        False,
+        "weigh the reference rule's 'ask' and 'wait' targets equally in ppo.imitation (the mean of the BCE over each "
+        "class; class-balanced BCE): a policy that cannot yet tell an old observation from a fresh one then sits "
+        "near P(q = 1) = 0.5, not at the rare 'ask' targets' rate (false: every step weighs the same)",
+    )
 
 
 @dataclass

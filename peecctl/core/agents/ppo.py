@@ -18,6 +18,8 @@ and in the advantage normalisation.
 q_ref the reference query rule on the rollout's observations (kickstarting: a teacher's
 distillation term beside PPO's own, Schmitt et al. 2018): a query policy that starts near
 "never ask" rarely meets the states where asking pays, and the term points it at them.
+``ppo.imitation_balance`` averages the BCE over the rule's "ask" steps and over its "wait"
+steps separately, then the two means, so the rare "ask" targets weigh as much as the rest.
 
 Terminated (capture, shot) and truncated (time limit) stay apart up to GAE: a terminated
 step bootstraps nothing, a truncated step bootstraps the value of its final observation
@@ -335,7 +337,13 @@ class RecurrentPPO:
         if self.cfg.imitation <= 0 or self.reference is None:
             return loss, {}
         target = torch.as_tensor(self.reference(seqs.take(rollout.obs)), device=self.device)
-        bce = masked_mean(F.binary_cross_entropy_with_logits(logits, target, reduction="none"), mask)
+        each = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+        if self.cfg.imitation_balance:
+            ask, wait = mask & (target > 0.5), mask & (target <= 0.5)
+            bce = 0.5 * (masked_mean(each, ask) + masked_mean(each, wait)) if ask.any() and wait.any() else \
+                masked_mean(each, mask)
+        else:
+            bce = masked_mean(each, mask)
         return loss + self.cfg.imitation * bce, {"imitation": bce}
 
     def normalised_advantages(self, rollout: RolloutBuffer, last_value) -> tuple[np.ndarray, np.ndarray]:
