@@ -45,6 +45,7 @@ IMITATE_P2 = "agents.pursuer.td3.imitation=2"
 SHAPING_E = "agents.evader.distance_shaping=300"
 TANH = "agents.pursuer.ppo.activation=tanh"
 BALANCE = "agents.pursuer.ppo.imitation_balance=true"
+PPO_4X = ("agents.pursuer.ppo.epochs=4", "agents.pursuer.ppo.minibatches=8")
 HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponents.reference_fraction=0.5"]
 
 
@@ -117,6 +118,11 @@ RECIPES = {r.name: r for r in (
            "P(q = 1) near the 'ask' targets' rate", "quick", (*QUICK_QUERY, BALANCE), paper_base=False),
     Recipe("quick-reach-balanced", "quick-reach + ppo.imitation_balance", "quick",
            (*QUICK_QUERY, FEATURES_P + ",evader_reach", BALANCE), paper_base=False),
+    Recipe("quick-ppo4x", "today's `--profile quick` with 4 PPO epochs of 8 minibatches per rollout (2 of 4): four "
+           "times the query policy's optimiser steps (it makes ~120 updates in the whole quick budget; its output bias "
+           "stayed within 0.1 of its start in every row above)", "quick", (*QUICK_QUERY, *PPO_4X), paper_base=False),
+    Recipe("quick-ppo4x-balanced", "quick-ppo4x + ppo.imitation_balance", "quick",
+           (*QUICK_QUERY, *PPO_4X, BALANCE), paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),

@@ -248,13 +248,13 @@ def test_the_reference_query_rule_asks_once_the_last_observation_is_period_steps
     np.testing.assert_array_equal(reference_query(250, GAME)(obs), [[0, 0, 0], [0, 1, 1]])
 
 
-def _ppo_rollout(ppo, steps: int, lanes: int, rng):
-    """A rollout of zero rewards on internal states whose t - t0 is 0..200 steps (SHADOW's query
-    PPO, or MultiHead PPO, whose act returns the steering too)."""
+def _ppo_rollout(ppo, steps: int, lanes: int, rng, oldest: int = 200):
+    """A rollout of zero rewards on internal states whose t - t0 is 0..``oldest`` steps (SHADOW's
+    query PPO, or MultiHead PPO, whose act returns the steering too)."""
     rollout = ppo.new_rollout(steps)
     for t in range(steps):
         obs = rng.uniform(0, 1, (lanes, OBSERVATION_DIM)).astype(np.float32)
-        obs[:, FIELD["elapsed"]] = rng.integers(0, 201, lanes) / GAME.max_steps
+        obs[:, FIELD["elapsed"]] = rng.integers(0, oldest + 1, lanes) / GAME.max_steps
         zeros, starts = np.zeros(lanes), np.full(lanes, t == 0)
         acted, steering = ppo.act(obs), {}
         if len(acted) == 3:
@@ -289,6 +289,27 @@ def test_ppo_imitation_teaches_the_query_policy_the_reference_rule():
     assert (ppo.decide(test) == rule(test)).mean() >= 0.85
     plain = RecurrentPPO(OBSERVATION_DIM, config.agents.pursuer, seed=0, lanes=16)  # no reference: the paper's loss
     assert "imitation" not in plain.update(_ppo_rollout(plain, 8, 16, rng), np.zeros(16))
+
+
+def test_balanced_imitation_weighs_the_rules_rare_ask_targets_as_much_as_its_wait_targets():
+    """ppo.imitation_balance: the term is the mean of the BCE over the "ask" steps and the mean over
+    the "wait" steps (t - t0 0..110 steps here: "ask" targets are 10 % of the steps)."""
+    from peecctl.core.agents.ppo import RecurrentPPO
+    from peecctl.core.agents.reference import reference_query
+
+    assert PEECConfig().agents.pursuer.ppo.imitation_balance is False  # the default
+    for balance in (False, True):
+        config = load_config(None, ["agents.pursuer.ppo.imitation=5", "agents.pursuer.hidden_dim=32",
+                                    f"agents.pursuer.ppo.imitation_balance={str(balance).lower()}"])
+        rule = reference_query(100, GAME)
+        ppo = RecurrentPPO(OBSERVATION_DIM, config.agents.pursuer, seed=0, lanes=16, reference=rule)
+        rollout = _ppo_rollout(ppo, 32, 16, np.random.default_rng(0), oldest=110)
+        ask = rule(rollout.obs).mean()  # ~11 / 111
+        # P(q = 1) = 0.05 at the start: BCE -log 0.05 on an "ask" target, -log 0.95 on a "wait" target
+        expected = (0.5 * -np.log(0.05) + 0.5 * -np.log(0.95) if balance  # 1.52
+                    else ask * -np.log(0.05) + (1 - ask) * -np.log(0.95))  # 0.34
+        first = ppo.update(rollout, np.zeros(16))
+        assert first["imitation"] == pytest.approx(expected, rel=0.05)
 
 
 def test_ppo_imitation_teaches_multihead_ppos_query_head_too():
@@ -411,11 +432,11 @@ def test_exact_resume_with_every_recipe_field_set(tiny_config):
     from tests.training_checks import assert_same_parameters, resumed_run
 
     fields = [*OPPONENTS, "training.curriculum_episodes=20", "training.curriculum_speed_ratio=1.5",
-              "agents.pursuer.features=bearing,distance,shot_probability", "agents.evader.features=bearing,distance",
-              "agents.pursuer.ppo.initial_query_probability=0.05", "agents.pursuer.td3.warmup=reference",
-              "agents.evader.td3.warmup=reference", "agents.pursuer.td3.imitation=1",
+              "agents.pursuer.features=bearing,distance,shot_probability,evader_reach",
+              "agents.evader.features=bearing,distance", "agents.pursuer.ppo.initial_query_probability=0.05",
+              "agents.pursuer.td3.warmup=reference", "agents.evader.td3.warmup=reference", "agents.pursuer.td3.imitation=1",
               "agents.pursuer.ppo.imitation=1", "agents.pursuer.ppo.imitation_period=20",
-              "agents.pursuer.ppo.activation=tanh", "agents.pursuer.features=bearing,evader_reach"]
+              "agents.pursuer.ppo.activation=tanh", "agents.pursuer.ppo.imitation_balance=true"]
     uninterrupted, first, resumed = resumed_run(tiny_config(*fields, episodes=40), steps=450)
     assert 16 <= first.episodes_done < 40
     assert_same_parameters(uninterrupted.pursuer.navigation.actor, resumed.pursuer.navigation.actor)
