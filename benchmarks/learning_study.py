@@ -55,10 +55,11 @@ HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponen
 #: (parallel_updates as then too; with the study's one torch thread it changes nothing.)
 STUDY_BASE = ("agents.pursuer.td3.warmup_steps=5000", "agents.evader.td3.warmup_steps=5000",
               "training.parallel_updates=true")
-#: Every recipe also gets the quick profile's query fields as they were while the rows were measured
-#: (before 2026-12-18 the profile had neither; today's ``--profile quick`` is ``default-qimitate5-qlr3e-3``).
-QUICK_BEFORE_QUERY = ("agents.pursuer.ppo.imitation=0", "agents.pursuer.ppo.lr=0.0003")
-#: ... and back to today's quick profile's query fields, for the recipes measured since.
+#: Every recipe also gets the quick profile's query fields as they were before 2026-12-18, so each row
+#: reproduces with today's profile (``quick-ppo4x``: imitation 5, ppo.lr 3e-3, 4 epochs of 8 minibatches).
+QUICK_BEFORE_QUERY = ("agents.pursuer.ppo.imitation=0", "agents.pursuer.ppo.lr=0.0003", "agents.pursuer.ppo.epochs=2",
+                      "agents.pursuer.ppo.minibatches=4")
+#: ... and the quick profile's query fields of 2026-12-18 (``default-qimitate5-qlr3e-3``), for the rows built on it.
 QUICK_QUERY = ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003")
 
 
@@ -103,22 +104,22 @@ RECIPES = {r.name: r for r in (
            ("agents.pursuer.ppo.imitation=20", "agents.pursuer.ppo.lr=0.003"), paper_base=False),
     Recipe("default-qimitate5-qlr3e-3-ent0", "default-qimitate5-qlr3e-3 without the PPO entropy bonus (0.01)", "quick",
            ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003", NO_ENTROPY), paper_base=False),
-    Recipe("quick-reach", "today's `--profile quick` (default-qimitate5-qlr3e-3) + the pursuer's derived feature "
+    Recipe("quick-reach", "the quick profile of 2026-12-18 (default-qimitate5-qlr3e-3) + the pursuer's derived feature "
            "evader_reach (v_e (t - t0) / W: the observation's age in a unit 0.8 to 31 times finer than (t - t0) / T, by the evader's speed)",
            "quick", (QUICK_QUERY + (FEATURES_P + ",evader_reach",)), paper_base=False),
     Recipe("quick-reach-both", "quick-reach + evader_reach for the evader too", "quick",
            (QUICK_QUERY + (FEATURES_P + ",evader_reach", FEATURES_E + ",evader_reach")), paper_base=False),
-    Recipe("quick-tanh", "today's `--profile quick` with tanh in place of ReLU in the query policy's and its value "
+    Recipe("quick-tanh", "the quick profile of 2026-12-18 with tanh in place of ReLU in the query policy's and its value "
            "network's heads (ppo.activation): in 2 of 3 quick-reach seeds every ReLU unit of the policy head had died, "
            "a constant P(q = 1)", "quick", (*QUICK_QUERY, TANH), paper_base=False),
     Recipe("quick-reach-tanh", "quick-reach + ppo.activation tanh", "quick",
            (*QUICK_QUERY, FEATURES_P + ",evader_reach", TANH), paper_base=False),
-    Recipe("quick-balanced", "today's `--profile quick` with class-balanced imitation (ppo.imitation_balance): the "
+    Recipe("quick-balanced", "the quick profile of 2026-12-18 with class-balanced imitation (ppo.imitation_balance): the "
            "rule's rare 'ask' targets weigh as much as its 'wait' targets; the tanh and ReLU rows collapsed to one "
            "P(q = 1) near the 'ask' targets' rate", "quick", (*QUICK_QUERY, BALANCE), paper_base=False),
     Recipe("quick-reach-balanced", "quick-reach + ppo.imitation_balance", "quick",
            (*QUICK_QUERY, FEATURES_P + ",evader_reach", BALANCE), paper_base=False),
-    Recipe("quick-ppo4x", "today's `--profile quick` with 4 PPO epochs of 8 minibatches per rollout (2 of 4): four "
+    Recipe("quick-ppo4x", "the quick profile of 2026-12-18 with 4 PPO epochs of 8 minibatches per rollout (2 of 4): four "
            "times the query policy's optimiser steps (it makes ~120 updates in the whole quick budget; its output bias "
            "stayed within 0.1 of its start in every row above)", "quick", (*QUICK_QUERY, *PPO_4X), paper_base=False),
     Recipe("quick-ppo4x-balanced", "quick-ppo4x + ppo.imitation_balance", "quick",

@@ -101,19 +101,20 @@ def test_flatten_and_hash():
 
 
 def test_the_quick_profile_is_the_default_recipe_at_small_sizes_with_its_measured_query_policy():
-    """--profile quick changes sizes and schedule, and the two query fields measured at its budget
-    (docs/learning.md, default-qimitate5-qlr3e-3); every other field is the default recipe."""
+    """--profile quick changes sizes and schedule, and the query fields measured at its budget
+    (docs/learning.md, quick-ppo4x); every other field is the default recipe."""
     from peecctl.commands.train import profile_file
     from peecctl.core.config import flatten, load_config
 
     quick, defaults = flatten(load_config(profile_file("quick"))), flatten(load_config(None))
     changed = {key: quick[key] for key in quick if quick[key] != defaults[key]}
-    sizes = {"training.episodes": 1200, "training.parallel_episodes": 64, "training.validate_every": 100,
+    sizes = {"training.episodes": 1000, "training.parallel_episodes": 64,
              "agents.pursuer.hidden_dim": 64, "agents.evader.hidden_dim": 64,
              "agents.pursuer.td3.warmup_steps": 20000, "agents.evader.td3.warmup_steps": 20000,
              "agents.pursuer.td3.update_every": 64, "agents.evader.td3.update_every": 64,
              "agents.pursuer.ppo.rollout_steps": 64}
-    assert changed == {**sizes, "agents.pursuer.ppo.imitation": 5.0, "agents.pursuer.ppo.lr": 3e-3}
+    assert changed == {**sizes, "agents.pursuer.ppo.imitation": 5.0, "agents.pursuer.ppo.lr": 3e-3,
+                       "agents.pursuer.ppo.epochs": 4, "agents.pursuer.ppo.minibatches": 8}
 
 
 def test_the_paper_profile_holds_the_papers_table_field_by_field():
