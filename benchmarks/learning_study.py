@@ -124,6 +124,11 @@ RECIPES = {r.name: r for r in (
            "stayed within 0.1 of its start in every row above)", "quick", (*QUICK_QUERY, *PPO_4X), paper_base=False),
     Recipe("quick-ppo4x-balanced", "quick-ppo4x + ppo.imitation_balance", "quick",
            (*QUICK_QUERY, *PPO_4X, BALANCE), paper_base=False),
+    Recipe("quick-ppo4x-eimitate", "quick-ppo4x (today's `--profile quick` at 3 CPU minutes) + TD3+BC imitation of the "
+           "flee steering in the evader's actor loss (agents.evader.td3.imitation 0.4, the pursuer's weight)", "quick",
+           (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4"), paper_base=False),
+    Recipe("quick-ppo4x-eimitate1", "quick-ppo4x-eimitate with weight 1", "quick",
+           (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=1"), paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),
