@@ -106,9 +106,9 @@ RECIPES = {r.name: r for r in (
            ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003", NO_ENTROPY), paper_base=False),
     Recipe("quick-reach", "the quick profile of 2026-12-18 (default-qimitate5-qlr3e-3) + the pursuer's derived feature "
            "evader_reach (v_e (t - t0) / W: the observation's age in a unit 0.8 to 31 times finer than (t - t0) / T, by the evader's speed)",
-           "quick", (QUICK_QUERY + (FEATURES_P + ",evader_reach",)), paper_base=False),
+           "quick", (*QUICK_QUERY, FEATURES_P + ",evader_reach"), paper_base=False),
     Recipe("quick-reach-both", "quick-reach + evader_reach for the evader too", "quick",
-           (QUICK_QUERY + (FEATURES_P + ",evader_reach", FEATURES_E + ",evader_reach")), paper_base=False),
+           (*QUICK_QUERY, FEATURES_P + ",evader_reach", FEATURES_E + ",evader_reach"), paper_base=False),
     Recipe("quick-tanh", "the quick profile of 2026-12-18 with tanh in place of ReLU in the query policy's and its value "
            "network's heads (ppo.activation): in 2 of 3 quick-reach seeds every ReLU unit of the policy head had died, "
            "a constant P(q = 1)", "quick", (*QUICK_QUERY, TANH), paper_base=False),
