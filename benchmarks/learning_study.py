@@ -55,10 +55,11 @@ HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponen
 #: (parallel_updates as then too; with the study's one torch thread it changes nothing.)
 STUDY_BASE = ("agents.pursuer.td3.warmup_steps=5000", "agents.evader.td3.warmup_steps=5000",
               "training.parallel_updates=true")
-#: Every recipe also gets the quick profile's query fields as they were before 2026-12-18, so each row
-#: reproduces with today's profile (``quick-ppo4x``: imitation 5, ppo.lr 3e-3, 4 epochs of 8 minibatches).
+#: Every recipe also gets the quick profile's query and evader fields as they were before 2026-12-18, so each
+#: row reproduces with today's profile (``quick-ppo4x-eimitate``: imitation 5, ppo.lr 3e-3, 4 epochs of 8
+#: minibatches, the evader's td3.imitation 0.4).
 QUICK_BEFORE_QUERY = ("agents.pursuer.ppo.imitation=0", "agents.pursuer.ppo.lr=0.0003", "agents.pursuer.ppo.epochs=2",
-                      "agents.pursuer.ppo.minibatches=4")
+                      "agents.pursuer.ppo.minibatches=4", "agents.evader.td3.imitation=0")
 #: ... and the quick profile's query fields of 2026-12-18 (``default-qimitate5-qlr3e-3``), for the rows built on it.
 QUICK_QUERY = ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003")
 
