@@ -58,7 +58,7 @@ STUDY_BASE = ("agents.pursuer.td3.warmup_steps=5000", "agents.evader.td3.warmup_
 #: Every recipe also gets the quick profile's query and evader fields as they were before 2026-12-18, so each
 #: row reproduces with today's profile (``quick-ppo4x-eimitate``: imitation 5, ppo.lr 3e-3, 4 epochs of 8
 #: minibatches, the evader's td3.imitation 0.4).
-QUICK_BEFORE_QUERY = ("agents.pursuer.ppo.imitation=0", "agents.pursuer.ppo.lr=0.0003", "agents.pursuer.ppo.epochs=2",
+QUICK_AS_STUDIED = ("agents.pursuer.ppo.imitation=0", "agents.pursuer.ppo.lr=0.0003", "agents.pursuer.ppo.epochs=2",
                       "agents.pursuer.ppo.minibatches=4", "agents.evader.td3.imitation=0")
 #: ... and the quick profile's query fields of 2026-12-18 (``default-qimitate5-qlr3e-3``), for the rows built on it.
 QUICK_QUERY = ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003")
@@ -126,7 +126,7 @@ RECIPES = {r.name: r for r in (
     Recipe("quick-ppo4x-balanced", "quick-ppo4x + ppo.imitation_balance", "quick",
            (*QUICK_QUERY, *PPO_4X, BALANCE), paper_base=False),
     Recipe("quick-ppo4x-eimitate", "quick-ppo4x (today's `--profile quick` at 3 CPU minutes) + TD3+BC imitation of the "
-           "flee steering in the evader's actor loss (agents.evader.td3.imitation 0.4, the pursuer's weight)", "quick",
+           "flee steering in the evader's actor loss (agents.evader.td3.imitation 0.4, the pursuer's weight; today's profile since)", "quick",
            (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4"), paper_base=False),
     Recipe("quick-ppo4x-eimitate1", "quick-ppo4x-eimitate with weight 1", "quick",
            (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=1"), paper_base=False),
@@ -184,7 +184,7 @@ def recipe_config(recipe: Recipe, seed: int):
     base = load_config(profile_file("paper")) if recipe.paper_base else None
     if recipe.profile:
         base = load_config(profile_file(recipe.profile), base=base)
-    overrides = [*(STUDY_BASE if recipe.paper_base else ()), *QUICK_BEFORE_QUERY, *recipe.overrides]
+    overrides = [*(STUDY_BASE if recipe.paper_base else ()), *QUICK_AS_STUDIED, *recipe.overrides]
     return load_config(None, [*overrides, f"training.seed={seed}", "training.episodes=1000000",
                               "training.torch_threads=1"], base=base)
 

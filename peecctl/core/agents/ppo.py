@@ -339,9 +339,10 @@ class RecurrentPPO:
         target = torch.as_tensor(self.reference(seqs.take(rollout.obs)), device=self.device)
         each = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
         bce = masked_mean(each, mask)
-        ask = mask & (target > 0.5)
-        if self.cfg.imitation_balance and ask.any() and (mask & ~ask).any():
-            bce = 0.5 * (masked_mean(each, ask) + masked_mean(each, mask & ~ask))
+        if self.cfg.imitation_balance:  # the 'ask' and 'wait' targets weigh the same, where both occur
+            ask, wait = mask & (target > 0.5), mask & (target <= 0.5)
+            if ask.any() and wait.any():
+                bce = 0.5 * (masked_mean(each, ask) + masked_mean(each, wait))
         return loss + self.cfg.imitation * bce, {"imitation": bce}
 
     def normalised_advantages(self, rollout: RolloutBuffer, last_value) -> tuple[np.ndarray, np.ndarray]:
