@@ -365,7 +365,7 @@ def test_ppo_lr_is_the_ppo_optimisers_learning_rate_and_moves_the_query_policy_f
 
 OPPONENTS = ["training.opponents.reference_episodes=8", "training.opponents.reference_fraction=0.25",
              "training.opponents.past_fraction=0.5", "training.opponents.past_pool=2",
-             "training.opponents.reference_pursuer=scripted-k20", "training.opponents.reference_evader=flee"]
+             "training.opponents.reference_pursuer=scripted-k20,scripted-k0", "training.opponents.reference_evader=flee"]
 
 
 def test_lane_modes_follow_the_phase_and_the_fractions():
@@ -389,6 +389,57 @@ def test_lane_modes_follow_the_phase_and_the_fractions():
     assert lane_modes(8, PEECConfig(), 0, True).tolist() == [VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER] * 4
     paper = load_config(None, ["training.opponents.reference_fraction=0"])
     assert (lane_modes(8, paper, 0, True) == CO_TRAINED).all()
+
+
+def test_several_reference_players_are_a_list_checked_name_by_name():
+    o = PEECConfig().training.opponents
+    assert o.reference_pursuer == ("scripted-k40",) and o.reference_evader == ("random-steering",)
+    o = load_config(None, ["training.opponents.reference_pursuer=scripted-k0, scripted-k40",
+                           "training.opponents.reference_evader=flee,random-steering"]).training.opponents
+    assert o.reference_pursuer == ("scripted-k0", "scripted-k40") and o.reference_evader == ("flee", "random-steering")
+    for value, says in (("scripted-k0,oracle", "'oracle' is not allowed"), ("scripted-k4,scripted-k4", "twice"),
+                        ("", "at least 1"), ("scripted-k-1", "not allowed")):
+        with pytest.raises(ConfigError, match=says):
+            load_config(None, [f"training.opponents.reference_pursuer={value}"])
+    with pytest.raises(ConfigError, match="'oracle' is not allowed"):
+        load_config(None, ["training.opponents.reference_evader=flee,oracle"])
+
+
+def test_several_reference_players_take_their_modes_lanes_in_turn():
+    from peecctl.core.opponents import (
+        CO_TRAINED,
+        VS_REFERENCE_EVADER,
+        VS_REFERENCE_PURSUER,
+        LaneMix,
+        Opponents,
+        shares,
+    )
+
+    lanes = np.array([False, True, False, True, True, False, True])
+    assert [m.tolist() for m in shares(lanes, 2)] == [[False, True, False, False, True, False, False],
+                                                      [False, False, False, True, False, False, True]]
+    assert shares(lanes, 1)[0].tolist() == lanes.tolist()
+
+    class Constant:  # a pursuer that always steers s and queries q
+        features = ()
+
+        def __init__(self, s, q):
+            self.s, self.q = s, q
+
+        def act(self, obs, deterministic):
+            return np.full(len(obs), self.s, dtype=np.float32), np.full(len(obs), self.q, dtype=np.int64)
+
+    mix = LaneMix("pursuer", Constant(0.0, 0), {VS_REFERENCE_PURSUER: [Constant(1.0, 1), Constant(2.0, 0)]}, 6)
+    mix.modes = np.array([VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER] * 3)
+    steer, query = mix.act(np.zeros((6, 3)), deterministic=True)
+    assert steer.tolist() == [0, 1, 0, 2, 0, 1] and query.tolist() == [0, 1, 0, 0, 0, 1]
+    mix.modes[:] = CO_TRAINED
+    assert mix.act(np.zeros((6, 3)), True)[0].tolist() == [0] * 6
+
+    config = load_config(None, ["training.opponents.reference_pursuer=scripted-k0,scripted-k10"])
+    learners = {"pursuer": Constant(0.0, 0), "evader": Constant(0.0, 0)}
+    references = Opponents(config, learners, lanes=8, seed=0).players["pursuer"].others[VS_REFERENCE_PURSUER]
+    assert [r.policy.query_every for r in references] == [0, 10]
 
 
 def test_a_learner_learns_only_in_the_lanes_it_plays(tiny_config):

@@ -46,10 +46,13 @@ KNOT = 1852.0 / 3600.0  # m/s
 LEARNING_RATE = 3e-4
 
 
-def _field(default: Any, doc: str, *, gt=None, ge=None, le=None, lt=None, choices=None, pattern=None):
+def _field(default: Any, doc: str, *, gt=None, ge=None, le=None, lt=None, choices=None, pattern=None,
+           min_items=0):
     """A config field with its documentation and allowed range (``pattern``: a regular expression
-    a string must match whole, given as (regex, how to describe it))."""
-    meta = {"doc": doc, "gt": gt, "ge": ge, "le": le, "lt": lt, "choices": choices, "pattern": pattern}
+    a string, or each name of a list, must match whole, given as (regex, how to describe it);
+    ``min_items``: the fewest names a list may hold)."""
+    meta = {"doc": doc, "gt": gt, "ge": ge, "le": le, "lt": lt, "choices": choices, "pattern": pattern,
+            "min_items": min_items}
     if isinstance(default, (list, dict)) or dataclasses.is_dataclass(default):
         return field(default_factory=lambda: default, metadata=meta)
     return field(default=default, metadata=meta)
@@ -349,11 +352,15 @@ class OpponentsConfig:
         1.0, "after those episodes, the share of lanes in which a learner meets a reference player (half for "
              "each learner); the rest co-train (1: the learners never meet each other while training, the measured "
              "default; 0: co-trained, the paper; docs/learning.md)", ge=0, le=1)
-    reference_pursuer: str = _field(
-        "scripted-k40", "the reference pursuer the learned evader meets",
-        pattern=(r"scripted-k\d+", "scripted-kK with K >= 0 (the scripted pursuer that queries every K steps)"))
-    reference_evader: str = _field(
-        "random-steering", "the reference evader the learned pursuer meets", choices=TRAINING_REFERENCE_EVADERS)
+    reference_pursuer: Names = _field(
+        ("scripted-k40",),
+        "the reference pursuers the learned evader meets; several (scripted-k0,scripted-k40) take its reference "
+        "lanes in turn, lane by lane",
+        min_items=1, pattern=(r"scripted-k\d+", "scripted-kK with K >= 0 (the scripted pursuer that queries every K steps)"))
+    reference_evader: Names = _field(
+        ("random-steering",),
+        "the reference evaders the learned pursuer meets; several take its reference lanes in turn, lane by lane",
+        min_items=1, choices=TRAINING_REFERENCE_EVADERS)
     past_fraction: float = _field(
         0.0, "share of lanes in which a learner meets a past checkpoint of its opponent (half for each learner), "
              "drawn from the last opponents.past_pool validation checkpoints, redrawn at every validation", ge=0, le=1)
@@ -498,11 +505,14 @@ def _coerce(key: str, value: Any, tp: Any, meta: dict) -> Any:
         items = [v.strip() for v in value.split(",") if v.strip()] if isinstance(value, str) else value
         if not isinstance(items, (list, tuple)) or not all(isinstance(v, str) for v in items):
             raise ConfigError(f"{key} = {value!r} must be a list of names ({_describe_range(meta)})")
-        bad = [v for v in items if meta.get("choices") and v not in meta["choices"]]
+        bad = [v for v in items if (meta.get("choices") and v not in meta["choices"])
+               or (meta.get("pattern") and not re.fullmatch(meta["pattern"][0], v))]
         if bad:
             raise ConfigError(f"{key}: {bad[0]!r} is not allowed: {_describe_range(meta)}")
         if len(set(items)) != len(items):
             raise ConfigError(f"{key} = {value!r} names an item twice")
+        if len(items) < meta.get("min_items", 0):
+            raise ConfigError(f"{key} = {value!r} must name at least {meta['min_items']} ({_describe_range(meta)})")
         return tuple(items)
     if tp == Range:
         if isinstance(value, (int, float)) and not isinstance(value, bool):

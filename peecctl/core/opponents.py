@@ -7,8 +7,8 @@ assigned at each episode start from the lane's index, so the assignment is deter
 | mode | pursuer | evader | who learns |
 |---|---|---|---|
 | ``co-trained`` | learned | learned | both |
-| ``vs-reference-evader`` | learned | ``opponents.reference_evader`` | the pursuer |
-| ``vs-reference-pursuer`` | ``opponents.reference_pursuer`` | learned | the evader |
+| ``vs-reference-evader`` | learned | one of ``opponents.reference_evader`` | the pursuer |
+| ``vs-reference-pursuer`` | one of ``opponents.reference_pursuer`` | learned | the evader |
 | ``vs-past-evader`` | learned | a past checkpoint of the evader | the pursuer |
 | ``vs-past-pursuer`` | a past checkpoint of the pursuer | learned | the evader |
 
@@ -17,6 +17,9 @@ assigned at each episode start from the lane's index, so the assignment is deter
 - Afterwards the first ``reference_fraction`` of the lanes alternate between the two
   reference modes, the next ``past_fraction`` between the two past modes (once a validation
   checkpoint exists), and the rest co-train.
+- Where ``reference_pursuer`` (``reference_evader``) names several players, they take the
+  lanes of their mode in turn: the j-th such lane (in lane order) meets the (j mod n)-th name.
+  The lanes of a mode are the same ones at every episode start, so each lane keeps its player.
 - The past opponents are the acting networks of the last ``past_pool`` validation
   checkpoints (exactly what the run stores as its "checkpoint" artifacts), one per role
   at a time, redrawn after every validation.
@@ -69,20 +72,34 @@ def lane_modes(lanes: int, config: PEECConfig, episodes_started: int, have_past:
     return modes
 
 
+def shares(lanes: np.ndarray, n: int) -> list[np.ndarray]:
+    """``lanes`` (B,) bool split into n masks: the j-th true lane (in lane order) goes to mask j mod n."""
+    turn = (np.cumsum(lanes) - 1) % n
+    return [lanes & (turn == j) for j in range(n)]
+
+
 class LaneMix:
     """One role of the game, played per lane by the learner or by another opponent (a rollout Player).
 
-    ``learner``: the role's learning player; ``others``: mode -> the player that takes the role
-    in lanes of that mode. :attr:`modes` (B,) is set by the training loop at episode starts.
+    ``learner``: the role's learning player; ``others``: mode -> the players that take the role
+    in lanes of that mode, in turn (:func:`shares`). :attr:`modes` (B,) is set by the training
+    loop at episode starts.
     """
 
-    def __init__(self, role: str, learner, others: dict[int, object], lanes: int):
+    def __init__(self, role: str, learner, others: dict[int, list], lanes: int):
         self.role, self.learner, self.others = role, learner, others
         self.features = learner.features
         self.modes = np.full(lanes, CO_TRAINED, dtype=np.int64)
 
     def _players(self):
-        return [self.learner, *self.others.values()]
+        return [self.learner, *(player for players in self.others.values() for player in players)]
+
+    def _lanes(self):
+        """(lanes (B,) bool, player) for every other player with lanes now."""
+        for mode, players in self.others.items():
+            for lanes, player in zip(shares(self.modes == mode, len(players)), players, strict=True):
+                if lanes.any():
+                    yield lanes, player
 
     def begin(self, lanes: int) -> None:
         for player in self._players():
@@ -102,18 +119,14 @@ class LaneMix:
         fallback = OpponentEstimate(inputs["last_observed"][:, :2], np.zeros(len(self.modes)))  # no opponent model
         own = own or fallback
         position, sigma = np.array(own.position, dtype=float), np.array(own.sigma, dtype=float)
-        for mode, player in self.others.items():
+        for lanes, player in self._lanes():
             theirs = player.estimate(inputs) or fallback
-            lanes = self.modes == mode
             position[lanes], sigma[lanes] = np.asarray(theirs.position)[lanes], np.asarray(theirs.sigma)[lanes]
         return OpponentEstimate(position, sigma)
 
     def act(self, obs: np.ndarray, deterministic: bool):
         out = self.learner.act(obs, deterministic)
-        for mode, player in self.others.items():
-            lanes = self.modes == mode
-            if not lanes.any():
-                continue
+        for lanes, player in self._lanes():
             theirs = player.act(obs, True)
             if self.role == "pursuer":
                 out = (np.where(lanes, theirs[0], out[0]), np.where(lanes, theirs[1], out[1]).astype(np.int64))
@@ -137,13 +150,13 @@ class Opponents:
         self.past = None
         if o.past_fraction > 0:
             self.past = build_players(config, device, seed=0, lanes=lanes, learning=False)
-        references = {"pursuer": reference_player(o.reference_pursuer, config.game),
-                      "evader": reference_player(o.reference_evader, config.game)}
+        references = {"pursuer": [reference_player(name, config.game) for name in o.reference_pursuer],
+                      "evader": [reference_player(name, config.game) for name in o.reference_evader]}
         self.players = {}
         for role, learner in learners.items():
             others = {REFERENCE_MODE[role]: references[role]}
             if self.past is not None:
-                others[PAST_MODE[role]] = self.past[role]
+                others[PAST_MODE[role]] = [self.past[role]]
             self.players[role] = LaneMix(role, learner, others, lanes)
         self.episodes = np.zeros(len(MODE_NAMES), dtype=np.int64)  # episodes started per mode, all run
 
