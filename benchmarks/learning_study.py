@@ -130,6 +130,14 @@ RECIPES = {r.name: r for r in (
            (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4"), paper_base=False),
     Recipe("quick-ppo4x-eimitate1", "quick-ppo4x-eimitate with weight 1", "quick",
            (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=1"), paper_base=False),
+    Recipe("quick-ppo4x-eimitate-k0ref", "quick-ppo4x-eimitate with the evader's reference lanes against scripted "
+           "k = 0 instead of k = 40 (training.opponents.reference_pursuer)", "quick",
+           (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4", "training.opponents.reference_pursuer=scripted-k0"),
+           paper_base=False),
+    Recipe("quick-ppo4x-eimitate-mixref", "quick-ppo4x-eimitate with the evader's reference lanes split between "
+           "scripted k = 0 and k = 40, lane by lane", "quick",
+           (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4",
+            "training.opponents.reference_pursuer=scripted-k0,scripted-k40"), paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),

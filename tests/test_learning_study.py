@@ -41,3 +41,9 @@ def test_older_quick_rows_keep_the_query_and_evader_fields_they_ran_with(study):
     assert row["agents.pursuer.ppo.imitation"] == 5.0 and row["agents.pursuer.ppo.lr"] == 3e-3
     assert row["agents.evader.td3.imitation"] == 0
     assert _recipe_fields(study, "quick-ppo4x")["agents.evader.td3.imitation"] == 0
+
+
+def test_the_mixed_reference_row_splits_the_evaders_lanes_between_k0_and_k40(study):
+    row = _recipe_fields(study, "quick-ppo4x-eimitate-mixref")
+    assert tuple(row["training.opponents.reference_pursuer"]) == ("scripted-k0", "scripted-k40")
+    assert row["agents.evader.td3.imitation"] == 0.4
