@@ -9,7 +9,9 @@ in ``peecctl eval`` (``--query sampled``: q drawn from P(q = 1), as ``--set
 evaluation.query=sampled`` does), and prints the outcome rates and, per band of t - t0, how many
 steps fell there and the query policy's mean and largest P(q = 1). The greedy decision asks where
 P(q = 1) > 0.5, so a policy whose P(q = 1) rises with t - t0 but stays below 0.5 asks during
-training (sampled q) and never in evaluation (docs/learning.md).
+training (sampled q) and never in evaluation (docs/learning.md). It also counts the units of the
+policy head's hidden layer that pass a gradient on some step (ReLU: positive; tanh: not saturated):
+where none does, P(q = 1) is a constant.
 """
 
 from __future__ import annotations
@@ -54,6 +56,15 @@ def main() -> None:
         return decide(obs, uniforms)
 
     query.decide = recording_decide
+    activation = query.policy.head[1]  # the nonlinearity between the head's two linear layers
+    live = torch.zeros(query.policy.head[0].out_features, dtype=torch.bool)
+
+    def record_units(module, inputs, out):
+        # a unit passes a gradient where ReLU's output is positive, or tanh's is not saturated
+        passing = out > 0 if isinstance(module, torch.nn.ReLU) else out.abs() < 0.99
+        live.logical_or_(passing.reshape(-1, passing.shape[-1]).any(dim=0))
+
+    activation.register_forward_hook(record_units)
     evader = players["evader"] if args.evader == "own" else reference_player(args.evader, config.game)
     with torch.no_grad():
         records = play_episodes(config, evaluation_seeds(1, args.episodes), pursuer, evader)
@@ -62,6 +73,9 @@ def main() -> None:
     print(f"run {args.run} against {args.evader}, {args.episodes} episodes, {args.query} queries: P_win "
           f"{(outcome == 'capture').mean():.3f}, P_shot {(outcome == 'shot').mean():.3f}, C_ratio "
           f"{(records['queries'] / records['length']).mean():.4f}")
+    dead = " (none: P(q = 1) is the last layer's bias, the same in every state)" if not live.any() else ""
+    print(f"units of the policy head that pass a gradient on some step ({type(activation).__name__}): "
+          f"{int(live.sum())} of {len(live)}{dead}")
     print("| t - t0 (steps) | steps | mean P(q = 1) | largest P(q = 1) |\n|---|---|---|---|")
     for low, high in BANDS:
         band = (age >= low) & (age < high)
