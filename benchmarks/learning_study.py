@@ -56,10 +56,11 @@ HALF_REFERENCE = ["training.opponents.reference_episodes=200", "training.opponen
 STUDY_BASE = ("agents.pursuer.td3.warmup_steps=5000", "agents.evader.td3.warmup_steps=5000",
               "training.parallel_updates=true")
 #: Every recipe also gets the quick profile's query and evader fields as they were before 2026-12-18, so each
-#: row reproduces with today's profile (``quick-ppo4x-eimitate``: imitation 5, ppo.lr 3e-3, 4 epochs of 8
-#: minibatches, the evader's td3.imitation 0.4).
+#: row reproduces with today's profile (``quick-ppo4x-eimitate-tanh``: imitation 5, ppo.lr 3e-3, 4 epochs of 8
+#: minibatches, the evader's td3.imitation 0.4, ppo.activation tanh).
 QUICK_AS_STUDIED = ("agents.pursuer.ppo.imitation=0", "agents.pursuer.ppo.lr=0.0003", "agents.pursuer.ppo.epochs=2",
-                      "agents.pursuer.ppo.minibatches=4", "agents.evader.td3.imitation=0")
+                      "agents.pursuer.ppo.minibatches=4", "agents.evader.td3.imitation=0",
+                      "agents.pursuer.ppo.activation=relu")
 #: ... and the quick profile's query fields of 2026-12-18 (``default-qimitate5-qlr3e-3``), for the rows built on it.
 QUICK_QUERY = ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003")
 
@@ -125,9 +126,13 @@ RECIPES = {r.name: r for r in (
            "stayed within 0.1 of its start in every row above)", "quick", (*QUICK_QUERY, *PPO_4X), paper_base=False),
     Recipe("quick-ppo4x-balanced", "quick-ppo4x + ppo.imitation_balance", "quick",
            (*QUICK_QUERY, *PPO_4X, BALANCE), paper_base=False),
-    Recipe("quick-ppo4x-eimitate", "quick-ppo4x (today's `--profile quick` at 3 CPU minutes) + TD3+BC imitation of the "
+    Recipe("quick-ppo4x-eimitate", "quick-ppo4x (the evening's `--profile quick` at 3 CPU minutes) + TD3+BC imitation of the "
            "flee steering in the evader's actor loss (agents.evader.td3.imitation 0.4, the pursuer's weight; today's profile since)", "quick",
            (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4"), paper_base=False),
+    Recipe("quick-ppo4x-eimitate-tanh", "quick-ppo4x-eimitate with tanh in the query policy's and its value "
+           "network's heads (ppo.activation; today's `--profile quick`): the ReLU head died in 4 of 9 quick runs",
+           "quick", (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4", "agents.pursuer.ppo.activation=tanh"),
+           paper_base=False),
     Recipe("quick-ppo4x-eimitate1", "quick-ppo4x-eimitate with weight 1", "quick",
            (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=1"), paper_base=False),
     Recipe("quick-ppo4x-eimitate-k0ref", "quick-ppo4x-eimitate with the evader's reference lanes against scripted "

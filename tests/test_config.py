@@ -102,7 +102,7 @@ def test_flatten_and_hash():
 
 def test_the_quick_profile_is_the_default_recipe_at_small_sizes_with_its_measured_query_policy():
     """--profile quick changes sizes and schedule, and the query and evader fields measured at its
-    budget (docs/learning.md, quick-ppo4x, quick-ppo4x-eimitate); every other field is the default recipe."""
+    budget (docs/learning.md, quick-ppo4x, quick-ppo4x-eimitate, -tanh); every other field is the default recipe."""
     from peecctl.commands.train import profile_file
     from peecctl.core.config import flatten, load_config
 
@@ -115,7 +115,7 @@ def test_the_quick_profile_is_the_default_recipe_at_small_sizes_with_its_measure
              "agents.pursuer.ppo.rollout_steps": 64}
     assert changed == {**sizes, "agents.pursuer.ppo.imitation": 5.0, "agents.pursuer.ppo.lr": 3e-3,
                        "agents.pursuer.ppo.epochs": 4, "agents.pursuer.ppo.minibatches": 8,
-                       "agents.evader.td3.imitation": 0.4}
+                       "agents.pursuer.ppo.activation": "tanh", "agents.evader.td3.imitation": 0.4}
 
 
 def test_the_paper_profile_holds_the_papers_table_field_by_field():

@@ -30,7 +30,7 @@ def test_the_study_row_of_todays_quick_profile_is_that_profile_by_cpu_time(study
     from peecctl.core.config import flatten, load_config
 
     profile = flatten(load_config(profile_file("quick")))
-    row = _recipe_fields(study, "quick-ppo4x-eimitate")
+    row = _recipe_fields(study, "quick-ppo4x-eimitate-tanh")
     differ = {key for key in profile if profile[key] != row[key]}
     assert differ == {"training.seed", "training.episodes", "training.torch_threads"}
 
@@ -41,6 +41,7 @@ def test_older_quick_rows_keep_the_query_and_evader_fields_they_ran_with(study):
     assert row["agents.pursuer.ppo.imitation"] == 5.0 and row["agents.pursuer.ppo.lr"] == 3e-3
     assert row["agents.evader.td3.imitation"] == 0
     assert _recipe_fields(study, "quick-ppo4x")["agents.evader.td3.imitation"] == 0
+    assert _recipe_fields(study, "quick-ppo4x-eimitate")["agents.pursuer.ppo.activation"] == "relu"
 
 
 def test_the_mixed_reference_row_splits_the_evaders_lanes_between_k0_and_k40(study):
