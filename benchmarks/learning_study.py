@@ -63,6 +63,8 @@ QUICK_AS_STUDIED = ("agents.pursuer.ppo.imitation=0", "agents.pursuer.ppo.lr=0.0
                       "agents.pursuer.ppo.activation=relu")
 #: ... and the quick profile's query fields of 2026-12-18 (``default-qimitate5-qlr3e-3``), for the rows built on it.
 QUICK_QUERY = ("agents.pursuer.ppo.imitation=5", "agents.pursuer.ppo.lr=0.003")
+#: The evening's quick profile over QUICK_AS_STUDIED (``quick-ppo4x-eimitate``), for the rows built on it.
+QUICK_EIMITATE = (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4")
 
 
 @dataclass(frozen=True)
@@ -128,21 +130,20 @@ RECIPES = {r.name: r for r in (
            (*QUICK_QUERY, *PPO_4X, BALANCE), paper_base=False),
     Recipe("quick-ppo4x-eimitate", "quick-ppo4x (the evening's `--profile quick` at 3 CPU minutes) + TD3+BC imitation of the "
            "flee steering in the evader's actor loss (agents.evader.td3.imitation 0.4, the pursuer's weight; today's profile since)", "quick",
-           (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4"), paper_base=False),
+           QUICK_EIMITATE, paper_base=False),
     Recipe("quick-ppo4x-eimitate-tanh", "quick-ppo4x-eimitate with tanh in the query policy's and its value "
            "network's heads (ppo.activation; today's `--profile quick`): the ReLU head died in 4 of 9 quick runs",
-           "quick", (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4", "agents.pursuer.ppo.activation=tanh"),
+           "quick", (*QUICK_EIMITATE, "agents.pursuer.ppo.activation=tanh"),
            paper_base=False),
     Recipe("quick-ppo4x-eimitate1", "quick-ppo4x-eimitate with weight 1", "quick",
            (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=1"), paper_base=False),
     Recipe("quick-ppo4x-eimitate-k0ref", "quick-ppo4x-eimitate with the evader's reference lanes against scripted "
            "k = 0 instead of k = 40 (training.opponents.reference_pursuer)", "quick",
-           (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4", "training.opponents.reference_pursuer=scripted-k0"),
+           (*QUICK_EIMITATE, "training.opponents.reference_pursuer=scripted-k0"),
            paper_base=False),
     Recipe("quick-ppo4x-eimitate-mixref", "quick-ppo4x-eimitate with the evader's reference lanes split between "
            "scripted k = 0 and k = 40, lane by lane", "quick",
-           (*QUICK_QUERY, *PPO_4X, "agents.evader.td3.imitation=0.4",
-            "training.opponents.reference_pursuer=scripted-k0,scripted-k40"), paper_base=False),
+           (*QUICK_EIMITATE, "training.opponents.reference_pursuer=scripted-k0,scripted-k40"), paper_base=False),
     Recipe("features", "+ derived features (pursuer: bearing, distance, shot probability, wall ahead; evader: bearing, "
            "distance, wall ahead)", "quick", (FEATURES_P, FEATURES_E)),
     Recipe("features-q05", "+ initial query probability 0.05", "quick", (FEATURES_P, FEATURES_E, Q05)),

@@ -433,7 +433,7 @@ def test_several_reference_players_take_their_modes_lanes_in_turn():
     mix.modes = np.array([VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER] * 3)
     steer, query = mix.act(np.zeros((6, 3)), deterministic=True)
     assert steer.tolist() == [0, 1, 0, 2, 0, 1] and query.tolist() == [0, 1, 0, 0, 0, 1]
-    mix.modes[:] = CO_TRAINED
+    mix.modes = np.full(6, CO_TRAINED)  # LaneMix reads its modes when they are set, at episode starts
     assert mix.act(np.zeros((6, 3)), True)[0].tolist() == [0] * 6
 
     config = load_config(None, ["training.opponents.reference_pursuer=scripted-k0,scripted-k10"])

@@ -29,7 +29,7 @@ else:  # pragma: no cover
 from peecctl.core.errors import ConfigError
 
 Range = tuple[float, float]
-Names = tuple[str, ...]  # a list of names, each one of the field's choices (TOML array or "a,b")
+Names = tuple[str, ...]  # a list of names, each one of the field's choices or matching its pattern (TOML array or "a,b")
 
 #: The nonlinearities a PPO learner's networks may use (``ppo.activation``; peecctl/core/agents/networks.py).
 ACTIVATION_NAMES = ("relu", "tanh")

@@ -91,15 +91,20 @@ class LaneMix:
         self.features = learner.features
         self.modes = np.full(lanes, CO_TRAINED, dtype=np.int64)
 
+    @property
+    def modes(self) -> np.ndarray:
+        return self._modes
+
+    @modes.setter
+    def modes(self, modes: np.ndarray) -> None:
+        """Set at episode starts; the lanes of each other player follow from them once, not every step."""
+        self._modes = modes
+        self._lanes = [(lanes, player) for mode, players in self.others.items()
+                       for lanes, player in zip(shares(modes == mode, len(players)), players, strict=True)
+                       if lanes.any()]
+
     def _players(self):
         return [self.learner, *(player for players in self.others.values() for player in players)]
-
-    def _lanes(self):
-        """(lanes (B,) bool, player) for every other player with lanes now."""
-        for mode, players in self.others.items():
-            for lanes, player in zip(shares(self.modes == mode, len(players)), players, strict=True):
-                if lanes.any():
-                    yield lanes, player
 
     def begin(self, lanes: int) -> None:
         for player in self._players():
@@ -114,19 +119,19 @@ class LaneMix:
 
     def estimate(self, inputs: dict) -> OpponentEstimate | None:
         own = self.learner.estimate(inputs)
-        if not any(np.any(self.modes == mode) for mode in self.others):
+        if not self._lanes:
             return own
         fallback = OpponentEstimate(inputs["last_observed"][:, :2], np.zeros(len(self.modes)))  # no opponent model
         own = own or fallback
         position, sigma = np.array(own.position, dtype=float), np.array(own.sigma, dtype=float)
-        for lanes, player in self._lanes():
+        for lanes, player in self._lanes:
             theirs = player.estimate(inputs) or fallback
             position[lanes], sigma[lanes] = np.asarray(theirs.position)[lanes], np.asarray(theirs.sigma)[lanes]
         return OpponentEstimate(position, sigma)
 
     def act(self, obs: np.ndarray, deterministic: bool):
         out = self.learner.act(obs, deterministic)
-        for lanes, player in self._lanes():
+        for lanes, player in self._lanes:
             theirs = player.act(obs, True)
             if self.role == "pursuer":
                 out = (np.where(lanes, theirs[0], out[0]), np.where(lanes, theirs[1], out[1]).astype(np.int64))
