@@ -46,6 +46,24 @@ def test_the_probe_matches_what_an_lstm_under_bf16_autocast_does():
     assert runs == worked
 
 
+def test_the_probe_answers_the_same_with_and_without_gradients(monkeypatch):
+    """Evaluations run under torch.no_grad(); the probe's first answer is cached for the process, so
+    it must not depend on the caller's grad mode (it did: on a CPU that runs bf16 LSTMs, `peecctl eval`
+    resolved auto to fp32 and a sweep worker, which probes while training, to bf16)."""
+    import contextlib
+
+    import torch
+
+    probe = bf16_runs.__wrapped__  # the uncached probe
+    with_gradients = probe("cpu")
+    with torch.no_grad():
+        assert probe("cpu") == with_gradients
+    # on any CPU: with autocast a no-op the probe's LSTM runs in fp32, so it must succeed under no_grad too
+    monkeypatch.setattr(torch, "autocast", lambda *args, **kwargs: contextlib.nullcontext())
+    with torch.no_grad():
+        assert probe("cpu") is True
+
+
 def test_the_default_evaluation_is_the_bare_set_and_fp32_its_own_on_the_same_seeds(tiny_config):
     config = tiny_config()
     state = policy_state(config)

@@ -218,11 +218,15 @@ def bf16_runs(device_type: str) -> bool:
 
     CUDA: the GPU supports bf16. CPU: a tiny LSTM forward and backward under autocast works;
     oneDNN's bf16 LSTM needs AVX-512 (e.g. Sapphire Rapids), and on an AVX2-only CPU (e.g. AMD
-    EPYC Milan) it raises. The probe draws from no random stream the run uses."""
+    EPYC Milan) it raises. The probe draws from no random stream the run uses, and runs with
+    gradients on whatever the caller's mode: the first call is cached for the process, and under
+    ``torch.no_grad()`` (an evaluation) its backward would fail on any CPU, so a bf16 machine
+    would evaluate in fp32 or bf16 by which came first."""
     if device_type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     try:
-        with torch.random.fork_rng(devices=[]), torch.autocast(device_type, dtype=torch.bfloat16):
+        with (torch.random.fork_rng(devices=[]), torch.enable_grad(),
+              torch.autocast(device_type, dtype=torch.bfloat16)):
             out, _ = torch.nn.LSTM(2, 4)(torch.zeros(3, 1, 2))
             out.float().sum().backward()
     except RuntimeError:
