@@ -10,6 +10,7 @@ from peecctl.core.errors import UsageError
 from peecctl.core.evaluation import evaluate
 from peecctl.core.methods import build_players
 from peecctl.core.store import Store
+from tests.hardware import needs_bf16
 
 
 def policy_state(config):
@@ -92,7 +93,8 @@ def test_auto_evaluates_in_fp32_where_bf16_cannot_run(tiny_config, no_bf16):
 @pytest.mark.parametrize("key", ["agents.pursuer.amp", "agents.evader.amp", "evaluation.amp"])
 def test_train_refuses_bf16_where_it_cannot_run_and_stores_nothing(cli, tmp_path, no_bf16, key):
     db = tmp_path / "runs.db"
-    result = cli("--db", db, "train", "shadow", "--profile", "quick", "--episodes", "4", "--set", f"{key}=bf16")
+    result = cli("--db", db, "train", "shadow", "--profile", "quick", "--episodes", "4", "--set", f"{key}=bf16",
+                 "--set", "training.torch_threads=1")  # pinned: no notice about other peecctl jobs of the host
     assert result.exit_code == 2, result.output
     assert result.stderr.strip().splitlines() == [
         f"Error: {key} = bf16: this CPU cannot run bf16 LSTMs (oneDNN needs AVX-512 on a CPU); set {key} to "
@@ -104,3 +106,24 @@ def test_an_evaluation_may_not_change_the_learners(tiny_config):
     config = tiny_config()
     with pytest.raises(UsageError, match="evaluation.amp"):
         evaluate(config, policy_state(config), episodes=2, overrides=["agents.pursuer.amp=off"])
+
+
+@pytest.mark.parametrize("amp", ["off", pytest.param("bf16", marks=needs_bf16)])
+def test_validation_plays_in_the_precision_of_evaluation_and_training_episodes_in_fp32(tiny_config, amp):
+    """Validation is an evaluation on its own seeds: under ``evaluation.amp`` (what `peecctl eval`
+    plays in), while training episodes act in fp32 whatever the updates use."""
+    import torch
+
+    from peecctl.core.training import CoTraining, MemorySink
+
+    trainer = CoTraining(tiny_config(f"evaluation.amp={amp}", episodes=4))
+    seen = {"validation": set(), "training": set()}
+    act = trainer.evader.act
+
+    def spying(obs, deterministic):
+        seen["validation" if deterministic else "training"].add(torch.is_autocast_enabled("cpu"))
+        return act(obs, deterministic)
+
+    trainer.evader.act = spying
+    trainer.run(MemorySink())
+    assert seen == {"validation": {amp == "bf16"}, "training": {False}}

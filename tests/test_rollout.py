@@ -105,3 +105,32 @@ def test_learned_players_keep_their_memory_when_the_batch_shrinks(monkeypatch, t
     # another batch size moves them by micrometres
     worst = max(np.abs(a - b).max() for a, b in zip(whole["pursuer_xy"], compacted["pursuer_xy"], strict=True))
     assert worst < 1e-3
+
+
+def test_players_acting_at_once_on_two_threads_play_the_same_episodes(tiny_config):
+    """The co-training loop's pool: the pursuer and the evader act (and estimate) at the same
+    time, every op in one thread, so each record is the one of acting one after the other."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import torch
+
+    from peecctl.core.methods import build_players
+
+    config = tiny_config("game.horizon=200")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        records = []
+        for pool in (None, ThreadPoolExecutor(1)):
+            players = build_players(config, learning=False)
+            records.append(play_episodes(config, np.arange(30), players["pursuer"], players["evader"],
+                                         series=True, positions=True, pool=pool))
+    finally:
+        torch.set_num_threads(threads)
+    serial, parallel = records
+    assert serial["outcome"].nunique() > 1 or serial["length"].nunique() > 1  # the episodes differ
+    for column in ("outcome", "length", "query_steps", "pursuer_payoff", "evader_payoff"):
+        assert serial[column].tolist() == parallel[column].tolist()
+    for column in ("pursuer_xy", "evader_xy", "sigma_pursuer"):
+        for a, b in zip(serial[column], parallel[column], strict=True):
+            np.testing.assert_array_equal(a, b)

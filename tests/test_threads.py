@@ -133,3 +133,76 @@ def test_a_local_sweep_gives_each_worker_its_share(monkeypatch):
     beside = LocalExecutor(workers=2)
     assert beside.threads == 2 and "each of the 2 workers gets 2 torch threads of the 8 cores, not 4" in beside.notice
     assert LocalExecutor(workers=2, threads=3).threads == 3  # given: as given
+
+
+# -- side_by_side: two independent calls at once ---------------------------------------------------
+
+
+def test_side_by_side_returns_both_results_in_order_with_or_without_a_pool():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from peecctl.core.threads import side_by_side
+
+    assert side_by_side(None, lambda: 1, lambda: "two") == (1, "two")
+    with ThreadPoolExecutor(1) as pool:
+        assert side_by_side(pool, lambda: 1, lambda: "two") == (1, "two")
+
+
+def test_the_second_call_runs_under_the_callers_grad_mode_and_autocast():
+    """Torch keeps both per thread: without carrying them the pool's call would record gradients
+    and compute in fp32 under a caller's no_grad and bf16 autocast."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from peecctl.core.threads import side_by_side
+
+    layer = torch.nn.Linear(4, 4)
+    x = torch.ones(2, 4)
+
+    def state():
+        y = layer(x)
+        return torch.is_grad_enabled(), y.requires_grad, y.dtype
+
+    with ThreadPoolExecutor(1) as pool:
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            here, there = side_by_side(pool, state, state)
+        assert here == there == (False, False, torch.bfloat16)
+        here, there = side_by_side(pool, state, state)
+        assert here == there == (True, True, torch.float32)
+
+
+def test_when_the_first_call_raises_the_second_has_finished():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from peecctl.core.threads import side_by_side
+
+    finished = []
+
+    def slow():
+        time.sleep(0.2)
+        finished.append(True)
+
+    def fails():
+        raise ValueError("first")
+
+    with ThreadPoolExecutor(1) as pool, pytest.raises(ValueError, match="first"):
+        side_by_side(pool, fails, slow)
+    assert finished == [True]
+
+
+def test_player_threads_halve_the_torch_threads_for_the_block_and_put_them_back():
+    from peecctl.core.threads import player_threads
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with player_threads("cpu") as pool:
+            assert pool is not None and torch.get_num_threads() == 1
+            assert pool.submit(lambda: 7).result() == 7
+        assert torch.get_num_threads() == 2
+        torch.set_num_threads(1)  # one thread: nothing to share
+        with player_threads("cpu") as pool:
+            assert pool is None and torch.get_num_threads() == 1
+        with player_threads("meta") as pool:  # not a CPU
+            assert pool is None
+    finally:
+        torch.set_num_threads(before)

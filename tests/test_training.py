@@ -103,12 +103,12 @@ def test_parallel_updates_give_the_numbers_of_a_one_thread_run(tiny_config):
     config = tiny_config(episodes=16)
     torch.set_num_threads(2)
     parallel = CoTraining(config)
-    assert parallel.update_pool is not None and torch.get_num_threads() == 1  # two update threads of one each
+    assert parallel.player_pool is not None and torch.get_num_threads() == 1  # two player threads of one each
     a = MemorySink()
     parallel.run(a)
     torch.set_num_threads(1)
     sequential = CoTraining(config)
-    assert sequential.update_pool is None
+    assert sequential.player_pool is None
     b = MemorySink()
     sequential.run(b)
     assert comparable(a.rows) == comparable(b.rows)

@@ -317,7 +317,7 @@ class AgentConfig:
         "auto",
         "autocast precision of the gradient updates: auto (bf16 where this machine runs bf16 LSTMs: AVX-512/AMX "
         "CPUs, bf16 GPUs; fp32 elsewhere, e.g. AVX2-only CPUs), bf16 (refused where it cannot run) or off (fp32); "
-        "acting is always fp32",
+        "acting in training episodes is always fp32 (validation plays in evaluation.amp)",
         choices=("auto", "bf16", "off"),
     )
     td3: TD3Config = _section(TD3Config, "TD3 navigation")
@@ -380,9 +380,10 @@ class TrainingConfig:
     torch_threads: int = _field(0, "torch CPU threads (0: this job's share of the cores beside the other peecctl jobs of the host, all of them when alone; docs/performance.md)", ge=0)
     parallel_updates: bool = _field(
         True,
-        "on a CPU job with 2 or more torch threads, run the pursuer's and the evader's updates at once in two threads, "
-        "each with half the torch threads (their learners share nothing; docs/performance.md); false: one after the "
-        "other with all threads")
+        "on a CPU job with 2 or more torch threads, run the pursuer's and the evader's updates, and their acting and "
+        "opponent-model estimates (training steps and validation), at once in two threads, each with half the torch "
+        "threads (the players share nothing: the same numbers; docs/performance.md); false: one after the other with "
+        "all threads")
     curriculum_episodes: int = _field(
         0, "speed-ratio curriculum: over this many training episodes the upper bound of rho rises linearly from "
            "training.curriculum_speed_ratio to game.speed_ratio's (0: no curriculum)", ge=0)
@@ -403,9 +404,9 @@ class EvaluationConfig:
     )
     amp: str = _field(
         "auto",
-        "precision of the networks while evaluating: auto (bf16 autocast where this machine runs bf16 LSTMs, 1.6x "
-        "faster on an AMX CPU; fp32 elsewhere), bf16 (refused where it cannot run) or off (fp32 everywhere, as "
-        "validation acts; the evaluation set id then says +evaluation.amp=off)",
+        "precision of the networks while evaluating and validating: auto (bf16 autocast where this machine runs bf16 "
+        "LSTMs, 1.3-1.6x faster on AVX-512 and AMX CPUs; fp32 elsewhere), bf16 (refused where it cannot run) or off "
+        "(fp32 everywhere, as training episodes act; the evaluation set id then says +evaluation.amp=off)",
         choices=("auto", "bf16", "off"),
     )
     query: str = _field(

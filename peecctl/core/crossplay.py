@@ -228,16 +228,13 @@ def play_pair(pursuer_config: PEECConfig, pursuer_state: dict, evader_config: PE
               episodes: int, eval_seed: int, device="cpu") -> pd.DataFrame:
     """One batch of the held-out episodes (deterministic) with a mixed pair; one record per episode.
     The game, the rewards and the acting precision are the pursuer run's."""
-    from peecctl.core.agents.networks import autocast
-    from peecctl.core.evaluation import evaluation_seeds
-    from peecctl.core.rollout import play_episodes
+    from peecctl.core.evaluation import evaluation_seeds, play_held_out
 
     if episodes < 1:
         raise UsageError("--episodes must be at least 1")
     pursuer, evader = pair_players(pursuer_config, pursuer_state, evader_config, evader_state, device)
     seeds = evaluation_seeds(eval_seed, episodes)
-    with autocast(device, pursuer_config.evaluation.amp, "evaluation.amp"):
-        return play_episodes(pursuer_config, seeds, pursuer, evader, deterministic=True, series=True)
+    return play_held_out(pursuer_config, seeds, pursuer, evader, device)
 
 
 @dataclass

@@ -24,6 +24,7 @@ from peecctl.core.errors import UsageError
 from peecctl.core.methods import build_players
 from peecctl.core.rollout import play_episodes
 from peecctl.core.seeding import EVALUATION, episode_seeds
+from peecctl.core.threads import player_threads
 
 #: Sections an evaluation may override: the game and the rewards, never the learners.
 EVALUATION_SECTIONS = ("game", "rewards")
@@ -110,9 +111,15 @@ def evaluate(run_config: PEECConfig, policy_state: dict, *, episodes: int | None
     config = evaluation_config(run_config, overrides)
     players = load_players(run_config, policy_state, device, query=config.evaluation.query)
     seeds = evaluation_seeds(eval_seed, episodes)
-    with autocast(device, config.evaluation.amp, "evaluation.amp"):
-        records = play_episodes(config, seeds, players["pursuer"], players["evader"], deterministic=True, series=True)
+    records = play_held_out(config, seeds, players["pursuer"], players["evader"], device)
     return evaluation_set_id(episodes, eval_seed, run_config, config), records
+
+
+def play_held_out(config: PEECConfig, seeds, pursuer, evader, device="cpu") -> pd.DataFrame:
+    """``seeds`` played deterministically, with sigma series, in ``evaluation.amp``; on a CPU job
+    with 2 or more torch threads the two players act at once on two threads (the same numbers)."""
+    with player_threads(device) as pool, autocast(device, config.evaluation.amp, "evaluation.amp"):
+        return play_episodes(config, seeds, pursuer, evader, deterministic=True, series=True, pool=pool)
 
 
 @torch.no_grad()

@@ -187,9 +187,7 @@ def play_with_reference(config: PEECConfig, policy_state: dict | None, pursuer: 
     """One cell with at least one reference player: ``pursuer`` / ``evader`` name a reference
     player, or are None for the learned player of the run whose ``config`` and ``policy_state``
     are given. The game, the rewards and the acting precision are ``config``'s."""
-    from peecctl.core.agents.networks import autocast
-    from peecctl.core.evaluation import load_players
-    from peecctl.core.rollout import play_episodes
+    from peecctl.core.evaluation import load_players, play_held_out
 
     learned = load_players(config, policy_state, device) if policy_state is not None else {}
     pursuer_player = reference_player(pursuer, config.game) if pursuer is not None else learned[PURSUER]
@@ -197,8 +195,7 @@ def play_with_reference(config: PEECConfig, policy_state: dict | None, pursuer: 
         evader_player = reference_player(evader, config.game)
     else:
         evader_player = learned[EVADER]
-    with autocast(device, config.evaluation.amp, "evaluation.amp"):
-        return play_episodes(config, seeds, pursuer_player, evader_player, deterministic=True, series=True)
+    return play_held_out(config, seeds, pursuer_player, evader_player, device)
 
 
 @dataclass

@@ -4,7 +4,7 @@ Training, validation, held-out evaluation and ``peecctl simulate`` all move the 
 :func:`step_players`, so every one of them builds observations and opponent estimates the
 same way:
 
-1. both players act on their internal states of step t;
+1. both players act on their internal states of step t (at once, on a two-thread ``pool``);
 2. the game steps to t+1;
 3. each player's opponent model predicts the opponent at t+1 from what it knew before this
    step's observation (last observed state at t0, t+1 - t0, own state at t+1), so a query's
@@ -15,6 +15,7 @@ same way:
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -24,6 +25,7 @@ import pandas as pd
 from peecctl.core.config import PEECConfig
 from peecctl.core.game import OUTCOME_NAMES, PEECGame, StepInfo
 from peecctl.core.mediator import FIELD, Mediator, OpponentEstimate
+from peecctl.core.threads import side_by_side
 
 #: :func:`play_episodes` drops finished episodes from the batch once this share of it has finished
 #: (an eighth: the networks' cost is about proportional to the lanes, the cut costs a few index copies) ...
@@ -98,29 +100,35 @@ class Step:
 
 
 def step_players(game: PEECGame, mediator: Mediator, pursuer: Player, evader: Player,
-                 obs_pursuer: np.ndarray, obs_evader: np.ndarray, deterministic: bool) -> Step:
-    """One step of both players and the game (see the module docstring for the order)."""
-    steer_p, query = pursuer.act(obs_pursuer, deterministic)
-    steer_e = evader.act(obs_evader, deterministic)
+                 obs_pursuer: np.ndarray, obs_evader: np.ndarray, deterministic: bool,
+                 pool: Executor | None = None) -> Step:
+    """One step of both players and the game (see the module docstring for the order). With
+    ``pool`` the two players act, and then estimate, at once (:func:`threads.side_by_side`): they
+    share nothing, so the numbers are the same."""
+    (steer_p, query), steer_e = side_by_side(pool, lambda: pursuer.act(obs_pursuer, deterministic),
+                                             lambda: evader.act(obs_evader, deterministic))
     info = game.step(steer_p, steer_e, query)
-    estimate_p = _estimate(pursuer, "pursuer", mediator, game.evader_xy)
-    estimate_e = _estimate(evader, "evader", mediator, game.pursuer_xy)
+    inputs_p, inputs_e = mediator.opponent_model_inputs("pursuer"), mediator.opponent_model_inputs("evader")
+    estimate_p, estimate_e = side_by_side(pool, lambda: _estimate(pursuer, inputs_p, game.evader_xy),
+                                          lambda: _estimate(evader, inputs_e, game.pursuer_xy))
     mediator.update(info)
     next_p, next_e = mediator.observations(estimate_p, estimate_e)
     return Step(info, np.asarray(steer_p), np.asarray(steer_e), np.asarray(query), estimate_p, estimate_e,
                 next_p, next_e)
 
 
-def _estimate(player: Player, role: str, mediator: Mediator, opponent_xy: np.ndarray) -> OpponentEstimate | None:
-    """The player's estimate of the opponent at t+1: its opponent model's, or, for a player that
-    ``sees_opponent`` (the oracle reference pursuer, not a legal player), the true position."""
+def _estimate(player: Player, inputs: dict[str, np.ndarray], opponent_xy: np.ndarray) -> OpponentEstimate | None:
+    """The player's estimate of the opponent at t+1: its opponent model's from ``inputs``
+    (``Mediator.opponent_model_inputs``), or, for a player that ``sees_opponent`` (the oracle
+    reference pursuer, not a legal player), the true position."""
     if getattr(player, "sees_opponent", False):
         return OpponentEstimate(opponent_xy, np.zeros(len(opponent_xy)))
-    return player.estimate(mediator.opponent_model_inputs(role))
+    return player.estimate(inputs)
 
 
 def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *, deterministic: bool = True,
-                  pins: dict | None = None, series: bool = False, positions: bool = False) -> pd.DataFrame:
+                  pins: dict | None = None, series: bool = False, positions: bool = False,
+                  pool: Executor | None = None) -> pd.DataFrame:
     """Play one episode per seed, all in one batch, until every episode has ended.
 
     ``pins`` (keyword arguments of :meth:`PEECGame.reset`) fix parameters for every episode.
@@ -132,7 +140,7 @@ def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *,
     steps 1..T_f, 0 just after an observation, NaN for a player without opponent model) and,
     in ``extra``, the pursuer's per-step estimate error (m) and t - t0 (steps). With
     ``positions`` also pursuer_xy / evader_xy: (T_f + 1, 2) positions in metres, row 0 the
-    start (for figures; the store does not keep them).
+    start (for figures; the store does not keep them). ``pool``: see :func:`step_players`.
     """
     seeds = np.asarray(seeds, dtype=np.int64)
     n = len(seeds)
@@ -168,7 +176,7 @@ def play_episodes(config: PEECConfig, seeds, pursuer: Player, evader: Player, *,
                 part.keep_lanes(keep)
             lanes, obs_p, obs_e = lanes[keep], obs_p[keep], obs_e[keep]
         t_before = game.step_count.copy()
-        step = step_players(game, mediator, pursuer, evader, obs_p, obs_e, deterministic)
+        step = step_players(game, mediator, pursuer, evader, obs_p, obs_e, deterministic, pool)
         info = step.info
         payoff_p[lanes] += info.reward_pursuer
         payoff_e[lanes] += info.reward_evader

@@ -9,6 +9,10 @@ evaluate (:func:`other_peecctl_jobs`, read from ``/proc``; none where there is n
 a sweep counted once per worker process. Other programs' load is not counted: pin the threads
 for those cases.
 
+:func:`side_by_side` runs two independent calls at once on a two-thread pool (the co-training
+loop's: the players' updates, their acting, their validation), carrying the caller's grad mode
+and CPU autocast into the pool's thread, where torch keeps them per thread.
+
 The thread count changes float rounding at SPEC's network sizes (docs/experiments.md), so a
 run repeats its numbers only at the same count: whenever the share differs from the all-cores
 default, :func:`thread_notice` says so in one line, with the setting that pins it.
@@ -17,8 +21,15 @@ default, :func:`thread_notice` says so in one line, with the setting that pins i
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
+
+A = TypeVar("A")
+B = TypeVar("B")
 
 #: The commands that keep cores busy (training or evaluating), whose processes are counted.
 BUSY_COMMANDS = frozenset({"train", "eval", "ablate", "crossplay", "sensitivity", "simulate"})
@@ -68,6 +79,56 @@ def torch_threads(explicit: int = 0, jobs: int = 1) -> tuple[int, str | None]:
     others = other_peecctl_jobs()
     threads = choose_torch_threads(cores, sum(job.processes for job in others), 0, jobs)
     return threads, thread_notice(cores, others, threads, jobs)
+
+
+def player_pool(device) -> Executor | None:
+    """On a CPU job with 2 or more torch threads: halve them and return a pool of two threads for
+    the two players (their updates in training, :func:`side_by_side` for acting); else None."""
+    import torch
+
+    if torch.device(device).type != "cpu" or torch.get_num_threads() < 2:
+        return None
+    torch.set_num_threads(torch.get_num_threads() // 2)
+    return ThreadPoolExecutor(max_workers=2, thread_name_prefix="peecctl-player")
+
+
+@contextmanager
+def player_threads(device) -> Iterator[Executor | None]:
+    """:func:`player_pool` for the block; torch's thread count is put back afterwards."""
+    import torch
+
+    threads = torch.get_num_threads()
+    pool = player_pool(device)
+    try:
+        yield pool
+    finally:
+        if pool is not None:
+            pool.shutdown()
+        torch.set_num_threads(threads)
+
+
+def side_by_side(pool: Executor | None, first: Callable[[], A], second: Callable[[], B]) -> tuple[A, B]:
+    """``(first(), second())``: ``second`` on ``pool`` while ``first`` runs in this thread, or one
+    after the other where ``pool`` is None. ``second`` runs under this thread's grad mode and CPU
+    autocast. With one torch thread per call every op runs in one thread either way, so the
+    numbers are those of one after the other; if ``first`` raises, ``second`` finishes first."""
+    if pool is None:
+        return first(), second()
+    import torch
+
+    grad, amp, dtype = torch.is_grad_enabled(), torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu")
+
+    def carried() -> B:
+        with torch.set_grad_enabled(grad), torch.autocast("cpu", dtype=dtype, enabled=amp):
+            return second()
+
+    future = pool.submit(carried)
+    try:
+        a = first()
+    except BaseException:
+        future.exception()  # the other thread ends before this one unwinds
+        raise
+    return a, future.result()
 
 
 # -- the other peecctl processes of this host (Linux /proc) ---------------------------------------

@@ -22,7 +22,7 @@ with a past checkpoint of its opponent. A learner learns only from the lanes it 
 
 Every ``training.validate_every`` finished episodes (and at the end) the current policies
 play the ``training.validation_episodes`` fixed validation episodes deterministically, on a
-memory of their own; the validation metrics, the means of the losses and of the training
+memory of their own, in the precision of held-out evaluation (``evaluation.amp``); the validation metrics, the means of the losses and of the training
 episodes since the last validation go to the sink (the run's metrics), and a checkpoint is
 written: the policies (kind "checkpoint", kept for every validation) and the whole training
 state (:meth:`CoTraining.state_dict`, written as "resume.pt", only the latest kept), from
@@ -36,14 +36,13 @@ import math
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Mapping
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 import torch
 
-from peecctl.core.agents.networks import precision
+from peecctl.core.agents.networks import autocast, precision
 from peecctl.core.agents.player import LearningPlayer
 from peecctl.core.config import PEECConfig
 from peecctl.core.errors import PeecError
@@ -55,6 +54,7 @@ from peecctl.core.opponents import Opponents, uses_others
 from peecctl.core.rollout import play_episodes, step_players
 from peecctl.core.seeding import TRAINING, VALIDATION, episode_seeds
 from peecctl.core.shaping import distance_shaping, estimate_error, information_shaping
+from peecctl.core.threads import player_pool
 
 STATE_VERSION = 1
 
@@ -128,11 +128,9 @@ class CoTraining:
         self.opponents = Opponents(config, self.players, lanes, seed=tc.seed, device=self.device) if uses_others(
             config) else None
         self.acting = self.players if self.opponents is None else self.opponents.players
-        self.update_pool = None
-        if tc.parallel_updates and self.device.type == "cpu" and torch.get_num_threads() >= 2:
-            # two update threads of one torch thread each instead of one of two (docs/performance.md)
-            torch.set_num_threads(torch.get_num_threads() // 2)
-            self.update_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="peecctl-update")
+        # the two players' updates, acting and validation in two threads of one torch thread each
+        # instead of one of two (docs/performance.md)
+        self.player_pool = player_pool(self.device) if tc.parallel_updates else None
         self.game = PEECGame(lanes, config.game, config.rewards)
         agents = (config.agents.pursuer, config.agents.evader)
         self.shaping = any(agent.distance_shaping > 0 for agent in agents)
@@ -231,7 +229,7 @@ class CoTraining:
         d_before = self.game.distance() if self.shaping else None  # for the distance shaping only
         errors_before = self._estimate_errors(obs_p, obs_e) if self.information else None  # information shaping
         step = step_players(self.game, self.mediator, self.acting["pursuer"], self.acting["evader"], obs_p, obs_e,
-                            deterministic=False)
+                            deterministic=False, pool=self.player_pool)
         toc = time.perf_counter()
         self.phase_seconds["acting"] += toc - tic
         info = step.info
@@ -268,10 +266,10 @@ class CoTraining:
             self.obs = (step.next_obs_pursuer, step.next_obs_evader)
         learn = time.perf_counter()
         self.phase_seconds["experience"] += learn - toc
-        if self.update_pool is None:
+        if self.player_pool is None:
             done = [player.learn(obs) for player, obs in zip(self.players.values(), self.obs, strict=True)]
         else:  # the players' updates share nothing: each on its own core, every op single-threaded
-            futures = [self.update_pool.submit(player.learn, obs)
+            futures = [self.player_pool.submit(player.learn, obs)
                        for player, obs in zip(self.players.values(), self.obs, strict=True)]
             done = [future.result() for future in futures]
         for role, updates in zip(self.players, done, strict=True):
@@ -303,8 +301,10 @@ class CoTraining:
 
     def _validate_rows(self, count: bool = True) -> list[dict]:
         tic = time.perf_counter()
-        with self.pursuer.separate_memory(), self.evader.separate_memory():
-            records = play_episodes(self.config, self.validation_seeds, self.pursuer, self.evader, deterministic=True)
+        with (self.pursuer.separate_memory(), self.evader.separate_memory(),
+              autocast(self.device, self.config.evaluation.amp, "evaluation.amp")):  # the precision `peecctl eval` plays in
+            records = play_episodes(self.config, self.validation_seeds, self.pursuer, self.evader, deterministic=True,
+                                    pool=self.player_pool)
         self.phase_seconds["validation"] += time.perf_counter() - tic
         self.validations += count
         return [{"key": f"validation/{k}", "step": self.transitions, "episode": self.episodes_done, "value": v}
