@@ -162,6 +162,13 @@ class PPOConfig:
     entropy_coef: float = _field(0.01, "weight of the Bernoulli entropy bonus", ge=0)
     value_coef: float = _field(0.5, "weight of the value loss", ge=0)
     max_grad_norm: float = _field(0.5, "gradient norm clip, per network (policy, value)", gt=0)
+    target_kl: float = _field(
+        0.0,
+        "early stop of one PPO update: the first minibatch whose approx_kl (of the policy before its step against the "
+        "rollout's) exceeds 1.5 x target_kl is not applied and the update ends there, as SB3's target_kl; the number "
+        "of optimiser steps taken is the update's 'steps' row (0: off, every epoch and minibatch; docs/learning.md)",
+        ge=0,
+    )
     activation: str = _field(
         "relu",
         "nonlinearity between the two linear layers after the memory in the PPO policy and value networks (SHADOW's "

@@ -210,3 +210,48 @@ def test_decide_is_the_deterministic_act_without_the_value_net():
         q, _, _ = acting.act(obs, deterministic=True)
         np.testing.assert_array_equal(deciding.decide(obs), q)
     assert all(torch.equal(a, b) for a, b in zip(value_memory, deciding.hidden[1], strict=True))
+
+
+
+def _updated(target_kl: float):
+    """A fresh agent after one update (2 epochs x 4 minibatches, a large learning rate) at
+    ``ppo.target_kl``, and the approx_kl of its policy against the rollout's afterwards."""
+    agent = RecurrentPPO(OBS_DIM, small_config(ppo={"lr": 3e-2, "target_kl": target_kl, "rollout_steps": 12}),
+                         seed=0, lanes=8)
+    rollout = collect(agent, 12, 8, starts_at=[(4, lane) for lane in range(8)])
+    last = agent.value(np.zeros((8, OBS_DIM), np.float32))
+    stats = agent.update(rollout, last)
+    filled = rollout.filled()
+    advantages, returns = agent.normalised_advantages(filled, last)
+    seqs = split_into_sequences(filled.episode_starts, filled.valid)
+    with torch.no_grad():
+        after = float(agent.losses(filled, seqs, advantages, returns)["approx_kl"])
+    return agent, stats, after
+
+
+def test_without_a_kl_target_every_epoch_and_minibatch_steps_and_a_loose_target_changes_nothing():
+    agent, stats, _ = _updated(0.0)
+    assert stats["steps"] == 2 * 4
+    loose, loose_stats, _ = _updated(1e9)
+    assert loose_stats["steps"] == 8
+    for a, b in zip(agent.policy.parameters(), loose.policy.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_a_kl_target_ends_the_update_early_and_keeps_the_policy_nearer_the_rollouts():
+    _, free, free_after = _updated(0.0)
+    limited, stats, limited_after = _updated(1e-3)
+    assert 1 <= stats["steps"] < free["steps"] == 8
+    assert limited_after < free_after
+    again, again_stats, _ = _updated(1e-3)  # deterministic
+    assert again_stats["steps"] == stats["steps"]
+    for a, b in zip(limited.policy.parameters(), again.policy.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_target_kl_defaults_to_off_and_refuses_negative_values():
+    from peecctl.core.config import ConfigError, load_config
+
+    assert load_config(None, []).agents.pursuer.ppo.target_kl == 0.0
+    with pytest.raises(ConfigError, match="target_kl"):
+        load_config(None, ["agents.pursuer.ppo.target_kl=-0.01"])

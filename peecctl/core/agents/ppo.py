@@ -49,6 +49,7 @@ terminated, truncated, starts, bootstrap_value=boot)``; when ``rollout.full``:
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -354,28 +355,38 @@ class RecurrentPPO:
         return advantages.astype(np.float32), returns
 
     def update(self, rollout: RolloutBuffer, last_value) -> dict:
-        """``ppo.epochs`` passes of ``ppo.minibatches`` minibatches of whole sequences over the rollout."""
+        """``ppo.epochs`` passes of ``ppo.minibatches`` minibatches of whole sequences over the rollout,
+        ended early at the first minibatch whose approx_kl exceeds 1.5 x ``ppo.target_kl`` (when > 0),
+        which is not applied; ``steps`` says how many optimiser steps were taken."""
         rollout = rollout.filled()
         advantages, returns = self.normalised_advantages(rollout, last_value)
         seqs = split_into_sequences(rollout.episode_starts, rollout.valid)
         if seqs.count == 0:
             return {}
         totals: dict[str, float] = {}
-        count = 0
+        count = steps = 0
+        kl_limit = 1.5 * self.cfg.target_kl if self.cfg.target_kl > 0 else math.inf
         for _ in range(self.cfg.epochs):
             for mb_seqs in seqs.minibatches(self.cfg.minibatches, self.rng):
                 mb_losses = self.losses(rollout, mb_seqs, advantages, returns)
+                for key, value in mb_losses.items():
+                    totals[key] = totals.get(key, 0.0) + float(value.detach())
+                count += 1
+                if float(mb_losses["approx_kl"]) > kl_limit:
+                    break
                 self.optimizer.zero_grad(set_to_none=True)
                 mb_losses["loss"].backward()
                 torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(self.value_net.parameters(), self.cfg.max_grad_norm)
                 self.optimizer.step()
-                for key, value in mb_losses.items():
-                    totals[key] = totals.get(key, 0.0) + float(value.detach())
-                count += 1
+                steps += 1
+            else:
+                continue
+            break  # the KL limit was passed: the update ends here
         self.updates += 1
         stats = {key: value / count for key, value in totals.items()}
         stats["sequences"] = seqs.count
+        stats["steps"] = steps
         return stats
 
     # -- checkpoints -------------------------------------------------------------------------
