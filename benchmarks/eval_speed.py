@@ -1,15 +1,15 @@
 """Time ``evaluate`` (the held-out set, one batch) for full-size or trained networks.
 
     python benchmarks/eval_speed.py [--episodes 500] [--threads 2] [--amp off|bf16] [--hidden 256]
-        [--no-compact | --compact-fraction F] [--floor] [--one-after-the-other]
+        [--no-compact | --compact-fraction F] [--floor] [--players-at-once]
     python benchmarks/eval_speed.py --db runs.db --run RUN      # a trained run's latest checkpoint
 
 Without --run the networks are freshly initialised at the given width; their episodes end
 earlier or later than a trained run's, so the step count is printed with the time.
 
-With 2 or more threads the two players act at once, each on half the threads
-(``evaluation.play_held_out``); ``--one-after-the-other`` times them taking turns on all the
-threads instead (as before 2026-12-20).
+The players take turns on all the threads (``evaluation.play_held_out``); with 2 or more
+threads ``--players-at-once`` times them acting at once on two threads of half the threads each
+(``threads.player_pool``, as validation in training does).
 
 ``--floor`` also prints the time the acting networks' matrix products alone need for the
 episodes played (every episode's steps, no finished lane computed: the ideal compaction),
@@ -20,7 +20,6 @@ matrix, measured here, in fp32 (or bf16 under autocast with ``--amp bf16``).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import time
 
 import torch
@@ -43,15 +42,18 @@ def main() -> None:
     parser.add_argument("--compact-fraction", type=float, help="drop finished episodes once this share of the batch "
                         "has finished (default: rollout.COMPACT_FRACTION)")
     parser.add_argument("--floor", action="store_true", help="also print the matrix products' floor (see above)")
-    parser.add_argument("--one-after-the-other", action="store_true",
-                        help="the players take turns on all the threads (no player threads)")
+    parser.add_argument("--players-at-once", action="store_true",
+                        help="the players act at once on two threads of half the threads each")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    import peecctl.core.evaluation as evaluation
     import peecctl.core.rollout as rollout
 
-    if args.one_after_the_other:
-        evaluation.player_threads = lambda device: contextlib.nullcontext()
+    if args.players_at_once:
+        import peecctl.core.evaluation as evaluation
+        from peecctl.core.threads import player_pool
+
+        pool, play = player_pool("cpu"), rollout.play_episodes
+        evaluation.play_episodes = lambda *a, **k: play(*a, **k, pool=pool)
 
     if args.no_compact:
         rollout.COMPACT_MIN_LANES = 10**9
@@ -73,7 +75,7 @@ def main() -> None:
         _, records = evaluate(config, state, episodes=args.episodes)
         seconds = time.perf_counter() - tic
         print(f"episodes {args.episodes} threads {args.threads} amp {args.amp} compact {not args.no_compact} players "
-              f"{'taking turns' if args.one_after_the_other else 'at once'} hidden "
+              f"{'at once' if args.players_at_once else 'taking turns'} hidden "
               f"{config.agents.pursuer.hidden_dim}: {seconds:.2f} s; steps of the batch {records['length'].max()}, "
               f"mean length {records['length'].mean():.0f}, P_win {(records['outcome'] == 'capture').mean():.3f}, "
               f"P_shot {(records['outcome'] == 'shot').mean():.3f}")

@@ -189,20 +189,19 @@ def test_when_the_first_call_raises_the_second_has_finished():
     assert finished == [True]
 
 
-def test_player_threads_halve_the_torch_threads_for_the_block_and_put_them_back():
-    from peecctl.core.threads import player_threads
+
+def test_the_player_pool_halves_the_torch_threads_and_is_none_on_one_thread_or_off_the_cpu():
+    from peecctl.core.threads import player_pool
 
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        with player_threads("cpu") as pool:
-            assert pool is not None and torch.get_num_threads() == 1
-            assert pool.submit(lambda: 7).result() == 7
-        assert torch.get_num_threads() == 2
-        torch.set_num_threads(1)  # one thread: nothing to share
-        with player_threads("cpu") as pool:
-            assert pool is None and torch.get_num_threads() == 1
-        with player_threads("meta") as pool:  # not a CPU
-            assert pool is None
+        pool = player_pool("cpu")
+        assert pool is not None and torch.get_num_threads() == 1
+        assert pool.submit(lambda: 7).result() == 7
+        pool.shutdown()
+        assert player_pool("cpu") is None and torch.get_num_threads() == 1  # one thread: nothing to share
+        torch.set_num_threads(2)
+        assert player_pool("meta") is None and torch.get_num_threads() == 2  # not a CPU: threads untouched
     finally:
         torch.set_num_threads(before)

@@ -24,7 +24,6 @@ from peecctl.core.errors import UsageError
 from peecctl.core.methods import build_players
 from peecctl.core.rollout import play_episodes
 from peecctl.core.seeding import EVALUATION, episode_seeds
-from peecctl.core.threads import player_threads
 
 #: Sections an evaluation may override: the game and the rewards, never the learners.
 EVALUATION_SECTIONS = ("game", "rewards")
@@ -116,10 +115,11 @@ def evaluate(run_config: PEECConfig, policy_state: dict, *, episodes: int | None
 
 
 def play_held_out(config: PEECConfig, seeds, pursuer, evader, device="cpu") -> pd.DataFrame:
-    """``seeds`` played deterministically, with sigma series, in ``evaluation.amp``; on a CPU job
-    with 2 or more torch threads the two players act at once on two threads (the same numbers)."""
-    with player_threads(device) as pool, autocast(device, config.evaluation.amp, "evaluation.amp"):
-        return play_episodes(config, seeds, pursuer, evader, deterministic=True, series=True, pool=pool)
+    """``seeds`` played deterministically, with sigma series, in ``evaluation.amp``. The players
+    take turns on all the torch threads: acting at once on two threads of one each (as validation
+    does) was slower for 500 episodes on the 2-core EPYC (docs/performance.md)."""
+    with autocast(device, config.evaluation.amp, "evaluation.amp"):
+        return play_episodes(config, seeds, pursuer, evader, deterministic=True, series=True)
 
 
 @torch.no_grad()

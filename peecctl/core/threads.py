@@ -21,9 +21,8 @@ default, :func:`thread_notice` says so in one line, with the setting that pins i
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import Executor, ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
@@ -90,21 +89,6 @@ def player_pool(device) -> Executor | None:
         return None
     torch.set_num_threads(torch.get_num_threads() // 2)
     return ThreadPoolExecutor(max_workers=2, thread_name_prefix="peecctl-player")
-
-
-@contextmanager
-def player_threads(device) -> Iterator[Executor | None]:
-    """:func:`player_pool` for the block; torch's thread count is put back afterwards."""
-    import torch
-
-    threads = torch.get_num_threads()
-    pool = player_pool(device)
-    try:
-        yield pool
-    finally:
-        if pool is not None:
-            pool.shutdown()
-        torch.set_num_threads(threads)
 
 
 def side_by_side(pool: Executor | None, first: Callable[[], A], second: Callable[[], B]) -> tuple[A, B]:
