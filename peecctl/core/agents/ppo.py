@@ -366,23 +366,21 @@ class RecurrentPPO:
         totals: dict[str, float] = {}
         count = steps = 0
         kl_limit = 1.5 * self.cfg.target_kl if self.cfg.target_kl > 0 else math.inf
-        for _ in range(self.cfg.epochs):
-            for mb_seqs in seqs.minibatches(self.cfg.minibatches, self.rng):
-                mb_losses = self.losses(rollout, mb_seqs, advantages, returns)
-                for key, value in mb_losses.items():
-                    totals[key] = totals.get(key, 0.0) + float(value.detach())
-                count += 1
-                if float(mb_losses["approx_kl"]) > kl_limit:
-                    break
-                self.optimizer.zero_grad(set_to_none=True)
-                mb_losses["loss"].backward()
-                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.max_grad_norm)
-                torch.nn.utils.clip_grad_norm_(self.value_net.parameters(), self.cfg.max_grad_norm)
-                self.optimizer.step()
-                steps += 1
-            else:
-                continue
-            break  # the KL limit was passed: the update ends here
+        # every epoch's minibatches in turn (each epoch's order drawn when it begins)
+        minibatches = (mb for _ in range(self.cfg.epochs) for mb in seqs.minibatches(self.cfg.minibatches, self.rng))
+        for mb_seqs in minibatches:
+            mb_losses = self.losses(rollout, mb_seqs, advantages, returns)
+            for key, value in mb_losses.items():
+                totals[key] = totals.get(key, 0.0) + float(value.detach())
+            count += 1
+            if float(mb_losses["approx_kl"]) > kl_limit:
+                break  # the KL limit was passed: the update ends here, this minibatch not applied
+            self.optimizer.zero_grad(set_to_none=True)
+            mb_losses["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(self.value_net.parameters(), self.cfg.max_grad_norm)
+            self.optimizer.step()
+            steps += 1
         self.updates += 1
         stats = {key: value / count for key, value in totals.items()}
         stats["sequences"] = seqs.count
