@@ -205,3 +205,26 @@ def test_the_player_pool_halves_the_torch_threads_and_is_none_on_one_thread_or_o
         assert player_pool("meta") is None and torch.get_num_threads() == 2  # not a CPU: threads untouched
     finally:
         torch.set_num_threads(before)
+
+
+def test_every_player_pool_thread_runs_on_the_jobs_share_of_threads_from_its_first_task():
+    # OpenMP keeps the thread count per thread: a thread that has not yet run a torch parallel
+    # loop reports (and runs its first ops on) the machine's default, unless the pool set it.
+    import ctypes
+    from pathlib import Path
+
+    from peecctl.core.threads import player_pool
+
+    lib = next(Path(torch.__file__).parent.joinpath("lib").glob("libgomp*.so*"), None)
+    if lib is None:
+        pytest.skip("this torch has no GNU OpenMP runtime to ask")
+    omp = ctypes.CDLL(str(lib))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        pool = player_pool("cpu")
+        counts = {pool.submit(omp.omp_get_max_threads).result() for _ in range(6)}
+        pool.shutdown()
+    finally:
+        torch.set_num_threads(before)
+    assert counts == {1}

@@ -81,14 +81,23 @@ def torch_threads(explicit: int = 0, jobs: int = 1) -> tuple[int, str | None]:
 
 
 def player_pool(device) -> Executor | None:
-    """On a CPU job with 2 or more torch threads: halve them and return a pool of two threads for
-    the two players (their updates in training, :func:`side_by_side` for acting); else None."""
+    """On a CPU job with 2 or more torch threads: halve them and return a thread pool for the two
+    players (their updates in training, :func:`side_by_side` for acting); else None. It has a
+    third thread for the half an update splits off while both players' updates run (PPO's value
+    net beside its policy), so a pool thread waiting on such a half never waits on a queue.
+
+    Each pool thread sets its torch threads when it starts: OpenMP and MKL keep the count per
+    thread, and a new thread runs its first ops on all cores until torch's first parallel loop
+    in it sets the count. The pool starts a thread when a task finds none idle, at a moment that
+    depends on timing, so without this a run's numbers changed with when its threads began."""
     import torch
 
     if torch.device(device).type != "cpu" or torch.get_num_threads() < 2:
         return None
-    torch.set_num_threads(torch.get_num_threads() // 2)
-    return ThreadPoolExecutor(max_workers=2, thread_name_prefix="peecctl-player")
+    threads = torch.get_num_threads() // 2
+    torch.set_num_threads(threads)
+    return ThreadPoolExecutor(max_workers=3, thread_name_prefix="peecctl-player",
+                              initializer=torch.set_num_threads, initargs=(threads,))
 
 
 def side_by_side(pool: Executor | None, first: Callable[[], A], second: Callable[[], B]) -> tuple[A, B]:
