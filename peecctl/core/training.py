@@ -131,6 +131,8 @@ class CoTraining:
         # the two players' updates, acting and validation in two threads of one torch thread each
         # instead of one of two (docs/performance.md)
         self.player_pool = player_pool(self.device) if tc.parallel_updates else None
+        for player in self.players.values():  # and the halves of an update that has two (PPO's policy and value)
+            player.update_pool = self.player_pool
         self.game = PEECGame(lanes, config.game, config.rewards)
         agents = (config.agents.pursuer, config.agents.evader)
         self.shaping = any(agent.distance_shaping > 0 for agent in agents)

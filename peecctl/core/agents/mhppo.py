@@ -284,6 +284,18 @@ class MultiHeadPPO(RecurrentPPO):
                 "clip_fraction": clip_fraction, "log_std": self.policy.log_std.detach(), **imitation}
 
 
+    def minibatch(self, rollout: MultiHeadRollout, seqs: EpisodeSequences, advantages: np.ndarray,
+                  returns: np.ndarray, kl_limit: float, pool=None) -> dict[str, torch.Tensor]:
+        """The losses of one minibatch and, unless approx_kl exceeds ``kl_limit``, the clipped
+        gradients of both networks from one backward through their sum (``pool`` unused: the
+        halves at once are RecurrentPPO's)."""
+        losses = self.losses(rollout, seqs, advantages, returns)
+        if float(losses["approx_kl"]) <= kl_limit:
+            losses["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(self.value_net.parameters(), self.cfg.max_grad_norm)
+        return losses
+
 # -- the player ------------------------------------------------------------------------------------
 
 class MultiHeadPPOPlayer(LearningPlayer):

@@ -63,6 +63,7 @@ class LearningPlayer:
         self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
         self.transitions = 0  # valid transitions observed so far (all lanes)
         self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates
+        self.update_pool = None  # threads an update may split its independent halves onto (set by co-training)
 
     @property
     def modules(self) -> dict:

@@ -70,6 +70,7 @@ from peecctl.core.agents.networks import (
 )
 from peecctl.core.agents.replay import EpisodeSequences, split_into_sequences
 from peecctl.core.config import AgentConfig
+from peecctl.core.threads import side_by_side
 
 
 def bernoulli_log_prob(logits: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -307,28 +308,84 @@ class RecurrentPPO:
             self.config.gamma, self.cfg.gae_lambda,
         )
 
-    def losses(self, rollout: RolloutBuffer, seqs: EpisodeSequences, advantages: np.ndarray,
-               returns: np.ndarray) -> dict[str, torch.Tensor]:
-        """The PPO losses of the sequences ``seqs`` (normalised ``advantages`` and ``returns`` are (T, B))."""
-        logits, values = self.evaluate(rollout, seqs)
-
+    def _inputs(self, rollout: RolloutBuffer, seqs: EpisodeSequences):
+        """The sequences' observations (L, N, obs_dim), their mask (L, N) (valid, not padding) and
+        a function taking a (T, B) array of the rollout to (L, N)."""
         def t(array: np.ndarray) -> torch.Tensor:  # (T, B) -> (L, N)
             return torch.as_tensor(seqs.take(array), device=self.device)
 
         mask = t(rollout.valid) & torch.as_tensor(seqs.mask, device=self.device)
+        return t(rollout.obs), mask, t
+
+    def policy_losses(self, rollout: RolloutBuffer, seqs: EpisodeSequences, advantages: np.ndarray,
+                      inputs=None) -> dict[str, torch.Tensor]:
+        """The policy's half of the losses of ``seqs``: the clipped surrogate, the entropy, the
+        imitation term (when on), approx_kl and clip_fraction, and ``objective``, what the policy's
+        gradients come from (surrogate - entropy bonus + imitation)."""
+        obs, mask, t = inputs or self._inputs(rollout, seqs)
+        with autocast(self.device, self.config.amp):
+            logits = self.policy(obs, self._initial_state(rollout.initial_hidden[0], seqs))[0][..., 0].float()
         actions, old_logp = t(rollout.actions), t(rollout.logp)
         logp = bernoulli_log_prob(logits, actions)
         policy_loss = clipped_policy_loss(logp, old_logp, t(advantages), mask, self.cfg.clip)
-        value_loss = 0.5 * masked_mean((values - t(returns)) ** 2, mask)
         entropy = masked_mean(bernoulli_entropy(logits), mask)
-        loss = policy_loss + self.cfg.value_coef * value_loss - self.cfg.entropy_coef * entropy
-        loss, imitation = self.with_imitation(loss, logits, rollout, seqs, mask)
+        objective, imitation = self.with_imitation(policy_loss - self.cfg.entropy_coef * entropy,
+                                                   logits, rollout, seqs, mask)
         with torch.no_grad():
             log_ratio = logp - old_logp
             approx_kl = masked_mean(torch.exp(log_ratio) - 1.0 - log_ratio, mask)
             clip_fraction = masked_mean(((torch.exp(log_ratio) - 1.0).abs() > self.cfg.clip).float(), mask)
-        return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
+        return {"objective": objective, "policy_loss": policy_loss, "entropy": entropy,
                 "approx_kl": approx_kl, "clip_fraction": clip_fraction, **imitation}
+
+    def value_losses(self, rollout: RolloutBuffer, seqs: EpisodeSequences, returns: np.ndarray,
+                     inputs=None) -> dict[str, torch.Tensor]:
+        """The value net's half: ``value_loss`` and ``objective`` = value_coef x value_loss."""
+        obs, mask, t = inputs or self._inputs(rollout, seqs)
+        with autocast(self.device, self.config.amp):
+            values = self.value_net(obs, self._initial_state(rollout.initial_hidden[1], seqs))[0][..., 0].float()
+        value_loss = 0.5 * masked_mean((values - t(returns)) ** 2, mask)
+        return {"objective": self.cfg.value_coef * value_loss, "value_loss": value_loss}
+
+    def merged(self, policy: dict, value: dict) -> dict[str, torch.Tensor]:
+        """The two halves' statistics, and ``loss`` = policy_loss + value_coef x value_loss -
+        entropy_coef x entropy (+ imitation x BCE), the sum the update descends."""
+        loss = policy["policy_loss"] + value["objective"] - self.cfg.entropy_coef * policy["entropy"]
+        if "imitation" in policy:
+            loss = loss + self.cfg.imitation * policy["imitation"]
+        stats = {k: v for k, v in {**policy, **value}.items() if k != "objective"}
+        return {"loss": loss, **stats}
+
+    def losses(self, rollout: RolloutBuffer, seqs: EpisodeSequences, advantages: np.ndarray,
+               returns: np.ndarray) -> dict[str, torch.Tensor]:
+        """The PPO losses of the sequences ``seqs`` (normalised ``advantages`` and ``returns`` are (T, B))."""
+        inputs = self._inputs(rollout, seqs)
+        return self.merged(self.policy_losses(rollout, seqs, advantages, inputs),
+                           self.value_losses(rollout, seqs, returns, inputs))
+
+    def minibatch(self, rollout: RolloutBuffer, seqs: EpisodeSequences, advantages: np.ndarray,
+                  returns: np.ndarray, kl_limit: float, pool=None) -> dict[str, torch.Tensor]:
+        """The losses of one minibatch, and every network's clipped gradients unless approx_kl
+        exceeds ``kl_limit``. The policy and the value net share no parameter, so with a ``pool``
+        their halves (forward, backward, clip) run at once (:func:`threads.side_by_side`), each op
+        in one thread: the numbers of one after the other, and of one backward through the sum."""
+        inputs = self._inputs(rollout, seqs)
+
+        def half(losses, network, stop=lambda result: False):
+            def run():
+                result = losses()
+                if not stop(result):
+                    result["objective"].backward()
+                    torch.nn.utils.clip_grad_norm_(network.parameters(), self.cfg.max_grad_norm)
+                return result
+            return run
+
+        policy, value = side_by_side(
+            pool,
+            half(lambda: self.policy_losses(rollout, seqs, advantages, inputs), self.policy,
+                 stop=lambda result: float(result["approx_kl"]) > kl_limit),
+            half(lambda: self.value_losses(rollout, seqs, returns, inputs), self.value_net))
+        return self.merged(policy, value)
 
     def with_imitation(self, loss: torch.Tensor, logits: torch.Tensor, rollout, seqs: EpisodeSequences,
                        mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -354,10 +411,11 @@ class RecurrentPPO:
             advantages = np.where(rollout.valid, (advantages - valid_adv.mean()) / (valid_adv.std() + 1e-8), 0.0)
         return advantages.astype(np.float32), returns
 
-    def update(self, rollout: RolloutBuffer, last_value) -> dict:
+    def update(self, rollout: RolloutBuffer, last_value, pool=None) -> dict:
         """``ppo.epochs`` passes of ``ppo.minibatches`` minibatches of whole sequences over the rollout,
         ended early at the first minibatch whose approx_kl exceeds 1.5 x ``ppo.target_kl`` (when > 0),
-        which is not applied; ``steps`` says how many optimiser steps were taken."""
+        which is not applied; ``steps`` says how many optimiser steps were taken. With a ``pool``
+        the policy's and the value net's halves of each minibatch run at once (:meth:`minibatch`)."""
         rollout = rollout.filled()
         advantages, returns = self.normalised_advantages(rollout, last_value)
         seqs = split_into_sequences(rollout.episode_starts, rollout.valid)
@@ -369,16 +427,13 @@ class RecurrentPPO:
         # every epoch's minibatches in turn (each epoch's order drawn when it begins)
         minibatches = (mb for _ in range(self.cfg.epochs) for mb in seqs.minibatches(self.cfg.minibatches, self.rng))
         for mb_seqs in minibatches:
-            mb_losses = self.losses(rollout, mb_seqs, advantages, returns)
+            self.optimizer.zero_grad(set_to_none=True)
+            mb_losses = self.minibatch(rollout, mb_seqs, advantages, returns, kl_limit, pool)
             for key, value in mb_losses.items():
                 totals[key] = totals.get(key, 0.0) + float(value.detach())
             count += 1
             if float(mb_losses["approx_kl"]) > kl_limit:
                 break  # the KL limit was passed: the update ends here, this minibatch not applied
-            self.optimizer.zero_grad(set_to_none=True)
-            mb_losses["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.max_grad_norm)
-            torch.nn.utils.clip_grad_norm_(self.value_net.parameters(), self.cfg.max_grad_norm)
             self.optimizer.step()
             steps += 1
         self.updates += 1

@@ -94,7 +94,7 @@ class ShadowPlayer(LearningPlayer):
                 done.append(self.timed("navigation", lambda: self.navigation.update(self.navigation.sample(self.replay))))
                 self.td3_updates += 1
         if self.rollout is not None and self.rollout.full:
-            done.append(self.timed("query", lambda: self.query.update(self.rollout, self.query.value(obs))))
+            done.append(self.timed("query", lambda: self.query.update(self.rollout, self.query.value(obs), self.update_pool)))
             self.rollout = self.query.new_rollout()
         return done + super().learn(obs)
 
