@@ -389,8 +389,8 @@ class TrainingConfig:
         True,
         "on a CPU job with 2 or more torch threads, run the pursuer's and the evader's updates, and their acting and "
         "opponent-model estimates (training steps and validation), at once in two threads, each with half the torch "
-        "threads (the players share nothing: the same numbers; docs/performance.md); false: one after the other with "
-        "all threads")
+        "threads, and a PPO update's policy and value halves at once (they share nothing: the same numbers; "
+        "docs/performance.md); false: one after the other with all threads")
     curriculum_episodes: int = _field(
         0, "speed-ratio curriculum: over this many training episodes the upper bound of rho rises linearly from "
            "training.curriculum_speed_ratio to game.speed_ratio's (0: no curriculum)", ge=0)
