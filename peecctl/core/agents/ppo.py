@@ -35,7 +35,7 @@ Public API (B lanes, T = ``ppo.rollout_steps``):
 | ``value(obs) -> (B,)`` | V of obs from the current memory, which it leaves unchanged |
 | ``reset_hidden(mask)`` | mask (B,) bool: lanes that start a new episode before the next ``act`` (all True with another B: a fresh memory of B lanes) |
 | ``new_rollout(steps=None) -> RolloutBuffer`` | (T, B) buffers + the current memory as initial state |
-| ``update(rollout, last_value) -> dict`` | last_value (B,) = ``value(next obs)`` after the rollout; loss, policy_loss, value_loss, entropy, approx_kl, clip_fraction, sequences |
+| ``update(rollout, last_value, pool=None) -> dict`` | last_value (B,) = ``value(next obs)`` after the rollout; pool: threads for the policy's and the value net's halves at once (the same numbers); loss, policy_loss, value_loss, entropy, approx_kl, clip_fraction, sequences, steps |
 | ``state_dict()`` / ``load_state_dict(state)`` | weights, optimiser, counters, rng, acting memory |
 | ``acting_state()`` / ``restore_acting_state(state)`` | the acting memory and rng, set aside and put back |
 
