@@ -283,7 +283,6 @@ class MultiHeadPPO(RecurrentPPO):
                 "entropy_query": entropy_query, "entropy_steer": entropy_steer, "approx_kl": approx_kl,
                 "clip_fraction": clip_fraction, "log_std": self.policy.log_std.detach(), **imitation}
 
-
     def minibatch(self, rollout: MultiHeadRollout, seqs: EpisodeSequences, advantages: np.ndarray,
                   returns: np.ndarray, kl_limit: float, pool=None) -> dict[str, torch.Tensor]:
         """The losses of one minibatch and, unless approx_kl exceeds ``kl_limit``, the clipped
@@ -295,6 +294,7 @@ class MultiHeadPPO(RecurrentPPO):
             torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.max_grad_norm)
             torch.nn.utils.clip_grad_norm_(self.value_net.parameters(), self.cfg.max_grad_norm)
         return losses
+
 
 # -- the player ------------------------------------------------------------------------------------
 
