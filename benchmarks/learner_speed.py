@@ -32,7 +32,7 @@ from peecctl.core.agents.td3 import RecurrentTD3
 from peecctl.core.config import AgentConfig, GameConfig
 from peecctl.core.game import CAPTURE, PEECGame
 from peecctl.core.mediator import FIELD, OBSERVATION_DIM, Mediator
-from peecctl.core.threads import player_pool
+from peecctl.core.threads import player_threads
 
 #: the update precisions this machine runs (bf16 only where its CPU runs bf16 LSTMs)
 AMPS = ("off", "bf16") if bf16_runs("cpu") else ("off",)
@@ -130,15 +130,12 @@ def ppo_rows(config: AgentConfig, lanes, repeats, mean_length):
         ms = timed(lambda agent=agent, rollout=rollout, last=last: agent.update(rollout, last), max(1, repeats // 3))
         shape = f"{config.ppo.rollout_steps} x {lanes} lanes, {config.ppo.epochs} epochs x {config.ppo.minibatches} minibatches"
         rows.append(("PPO update (one rollout)", shape, amp, ms))
-        threads = torch.get_num_threads()
-        pool = player_pool("cpu")  # as co-training runs it: half the threads each, policy and value at once
-        if pool is not None:
-            ms = timed(lambda agent=agent, rollout=rollout, last=last, pool=pool: agent.update(rollout, last, pool),
-                       max(1, repeats // 3))
-            rows.append(("PPO update, policy and value halves at once", f"{shape}, {torch.get_num_threads()} "
-                         f"thread each", amp, ms))
-            pool.shutdown()
-            torch.set_num_threads(threads)
+        with player_threads("cpu") as pool:  # as co-training runs it: half the threads each, policy and value at once
+            if pool is not None:
+                ms = timed(lambda agent=agent, rollout=rollout, last=last, pool=pool: agent.update(rollout, last, pool),
+                           max(1, repeats // 3))
+                rows.append(("PPO update, policy and value halves at once",
+                             f"{shape}, {torch.get_num_threads()} thread each", amp, ms))
     return rows
 
 

@@ -228,3 +228,19 @@ def test_every_player_pool_thread_runs_on_the_jobs_share_of_threads_from_its_fir
     finally:
         torch.set_num_threads(before)
     assert counts == {1}
+
+
+def test_player_threads_give_the_pool_for_the_block_and_put_the_threads_back():
+    from peecctl.core.threads import player_threads
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with player_threads("cpu") as pool:
+            assert pool is not None and torch.get_num_threads() == 1
+            assert pool.submit(lambda: 7).result() == 7
+        assert torch.get_num_threads() == 2
+        with player_threads("meta") as pool:  # not a CPU
+            assert pool is None and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

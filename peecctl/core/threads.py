@@ -21,8 +21,9 @@ default, :func:`thread_notice` says so in one line, with the setting that pins i
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
@@ -98,6 +99,22 @@ def player_pool(device) -> Executor | None:
     torch.set_num_threads(threads)
     return ThreadPoolExecutor(max_workers=3, thread_name_prefix="peecctl-player",
                               initializer=torch.set_num_threads, initargs=(threads,))
+
+
+@contextmanager
+def player_threads(device) -> Iterator[Executor | None]:
+    """:func:`player_pool` for the block (a benchmark's or a test's); torch's thread count is put
+    back and the pool shut down afterwards."""
+    import torch
+
+    threads = torch.get_num_threads()
+    pool = player_pool(device)
+    try:
+        yield pool
+    finally:
+        if pool is not None:
+            pool.shutdown()
+        torch.set_num_threads(threads)
 
 
 def side_by_side(pool: Executor | None, first: Callable[[], A], second: Callable[[], B]) -> tuple[A, B]:

@@ -273,26 +273,25 @@ def _reference_update(agent: RecurrentPPO, rollout: RolloutBuffer, last) -> None
 
 @pytest.mark.parametrize("imitation", [0.0, 0.5])
 def test_the_policy_and_value_halves_at_once_give_the_numbers_of_one_backward_through_the_sum(imitation):
-    from peecctl.core.threads import player_pool
+    from peecctl.core.threads import player_threads
 
     config = small_config(ppo={"imitation": imitation})
     reference = lambda obs: (np.asarray(obs)[..., 0] > 0).astype(np.float32)  # noqa: E731
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
-    pool = player_pool("cpu")  # one torch thread per op, in this thread and the pool's
     try:
-        agents = [RecurrentPPO(OBS_DIM, config, seed=3, lanes=4, reference=reference) for _ in range(3)]
-        rollout = collect(agents[0], 12, 4, starts_at=[(0, 0), (5, 1), (8, 2)])
-        for other in agents[1:]:
-            other.load_state_dict(agents[0].state_dict())  # the rollout's rng and memory too
-        last = np.zeros(4, np.float32)
-        before = [p.detach().clone() for p in agents[0].policy.parameters()]
-        at_once = [agents[0].update(rollout, last, pool) for _ in range(2)][-1]
-        in_turn = [agents[1].update(rollout, last) for _ in range(2)][-1]
-        _reference_update(agents[2], rollout, last)
-        _reference_update(agents[2], rollout, last)
+        with player_threads("cpu") as pool:  # one torch thread per op, in this thread and the pool's
+            agents = [RecurrentPPO(OBS_DIM, config, seed=3, lanes=4, reference=reference) for _ in range(3)]
+            rollout = collect(agents[0], 12, 4, starts_at=[(0, 0), (5, 1), (8, 2)])
+            for other in agents[1:]:
+                other.load_state_dict(agents[0].state_dict())  # the rollout's rng and memory too
+            last = np.zeros(4, np.float32)
+            before = [p.detach().clone() for p in agents[0].policy.parameters()]
+            at_once = [agents[0].update(rollout, last, pool) for _ in range(2)][-1]
+            in_turn = [agents[1].update(rollout, last) for _ in range(2)][-1]
+            _reference_update(agents[2], rollout, last)
+            _reference_update(agents[2], rollout, last)
     finally:
-        pool.shutdown()
         torch.set_num_threads(threads)
     assert at_once == in_turn and at_once["steps"] == 8 and ("imitation" in at_once) == (imitation > 0)
     assert not all(torch.equal(a, b) for a, b in zip(before, agents[0].policy.parameters(), strict=True))
