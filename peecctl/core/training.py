@@ -131,8 +131,6 @@ class CoTraining:
         # the two players' updates, acting and validation in two threads of one torch thread each
         # instead of one of two (docs/performance.md)
         self.player_pool = player_pool(self.device) if tc.parallel_updates else None
-        for player in self.players.values():  # and the halves of an update that has two (PPO's policy and value)
-            player.update_pool = self.player_pool
         self.game = PEECGame(lanes, config.game, config.rewards)
         agents = (config.agents.pursuer, config.agents.evader)
         self.shaping = any(agent.distance_shaping > 0 for agent in agents)
@@ -271,7 +269,7 @@ class CoTraining:
         if self.player_pool is None:
             done = [player.learn(obs) for player, obs in zip(self.players.values(), self.obs, strict=True)]
         else:  # the players' updates share nothing: each on its own core, every op single-threaded
-            futures = [self.player_pool.submit(player.learn, obs)
+            futures = [self.player_pool.submit(player.learn, obs, self.player_pool)  # PPO's halves on it too
                        for player, obs in zip(self.players.values(), self.obs, strict=True)]
             done = [future.result() for future in futures]
         for role, updates in zip(self.players, done, strict=True):

@@ -269,3 +269,25 @@ def test_the_same_seed_gives_the_same_numbers_in_separate_ratio_mode(tiny_config
     CoTraining(tiny_config("method.name=mhppo", "agents.pursuer.mhppo.ratio=separate", "training.seed=1",
                            episodes=8)).run(c)
     assert comparable(c.rows) != comparable(a.rows)
+
+
+@pytest.mark.parametrize("ratio", ["joint", "separate"])
+def test_the_actor_and_critic_halves_at_once_give_the_numbers_of_one_after_the_other(ratio):
+    from peecctl.core.threads import player_threads
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with player_threads("cpu") as pool:  # one torch thread per op, in this thread and the pool's
+            agents = [MultiHeadPPO(OBS_DIM, mh_config(ratio), seed=1, lanes=4) for _ in range(2)]
+            rollout = collect(agents[0], 12, 4, starts_at=[(0, 0), (5, 1)])
+            agents[1].load_state_dict(agents[0].state_dict())  # the rollout's rng and memory too
+            last = np.zeros(4, np.float32)
+            at_once = [agents[0].update(rollout, last, pool) for _ in range(2)][-1]
+            in_turn = [agents[1].update(rollout, last) for _ in range(2)][-1]
+    finally:
+        torch.set_num_threads(threads)
+    assert at_once == in_turn and {"entropy_query", "entropy_steer", "log_std", "value_loss"} <= set(at_once)
+    for net in ("policy", "value_net"):
+        for a, b in zip(*(getattr(agent, net).parameters() for agent in agents), strict=True):
+            assert torch.equal(a, b)

@@ -338,7 +338,7 @@ class HyARPlayer(LearningPlayer):
         self.replay.add(obs, action, reward, next_obs, terminated, truncated, episode_starts, valid=valid)
         super().observe(obs, steer, query, reward, next_obs, terminated, truncated, episode_starts, valid)
 
-    def learn(self, obs: np.ndarray) -> list[tuple[str, dict]]:
+    def learn(self, obs: np.ndarray, pool=None) -> list[tuple[str, dict]]:
         done = []
         td3, learner = self.agent.td3, self.hyar
         if self.transitions >= max(td3.warmup_steps, 1):

@@ -172,7 +172,7 @@ class MultiHeadPPO(RecurrentPPO):
     ``seed`` fixes the weights, the sampled actions and the minibatch order. ``__init__``
     builds these networks in place of RecurrentPPO's (same attributes, so its memory,
     update loop and checkpoint apply unchanged); ``act``, ``decide``, ``new_rollout``,
-    ``evaluate`` and ``losses`` are overridden.
+    ``evaluate`` and ``policy_losses`` are overridden.
     """
 
     def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
@@ -256,44 +256,31 @@ class MultiHeadPPO(RecurrentPPO):
         return (clipped_policy_loss(logp_q, old_q, advantages, mask, clip)
                 + clipped_policy_loss(logp_u, old_u, advantages, mask, clip))
 
-    def losses(self, rollout: MultiHeadRollout, seqs: EpisodeSequences, advantages: np.ndarray,
-               returns: np.ndarray) -> dict[str, torch.Tensor]:
-        """The PPO losses of the sequences ``seqs`` (normalised ``advantages`` and ``returns`` are (T, B))."""
-        logits, means, values = self.evaluate(rollout, seqs)
-
-        def t(array: np.ndarray) -> torch.Tensor:  # (T, B) -> (L, N)
-            return torch.as_tensor(seqs.take(array), device=self.device)
-
-        mask = t(rollout.valid) & torch.as_tensor(seqs.mask, device=self.device)
+    def policy_losses(self, rollout: MultiHeadRollout, seqs: EpisodeSequences, advantages: np.ndarray,
+                      inputs=None) -> dict[str, torch.Tensor]:
+        """The actor's half of the losses of ``seqs`` (RecurrentPPO's value half and update do the
+        rest): the surrogate of ``mhppo.ratio``, both heads' entropies, the query head's imitation
+        term (when on), approx_kl and clip_fraction of the joint policy, log_std, ``entropy_bonus``
+        and ``objective``."""
+        obs, mask, t = inputs or self._inputs(rollout, seqs)
+        with autocast(self.device, self.config.amp):
+            logits, means, _ = self.policy(obs, self._initial_state(rollout.initial_hidden[0], seqs))
+        logits, means = logits.float(), means.float()
         old_q, old_u = t(rollout.logp), t(rollout.steer_logp)
         logp_q = bernoulli_log_prob(logits, t(rollout.actions))
         logp_u = squashed_gaussian_log_prob(t(rollout.pre_steer), means, self.policy.log_std)
         policy_loss = self.policy_loss(logp_q, logp_u, old_q, old_u, t(advantages), mask)
-        value_loss = 0.5 * masked_mean((values - t(returns)) ** 2, mask)
         entropy_query = masked_mean(bernoulli_entropy(logits), mask)
         entropy_steer = gaussian_entropy(self.policy.log_std)
-        loss = (policy_loss + self.cfg.value_coef * value_loss
-                - self.cfg.entropy_coef * (entropy_query + entropy_steer))
-        loss, imitation = self.with_imitation(loss, logits, rollout, seqs, mask)  # ppo.imitation, as SHADOW's
+        bonus = self.cfg.entropy_coef * (entropy_query + entropy_steer)
+        objective, imitation = self.with_imitation(policy_loss - bonus, logits, rollout, seqs, mask)  # as SHADOW's
         with torch.no_grad():
             log_ratio = logp_q + logp_u - old_q - old_u  # of the joint policy, in both ratio modes
             approx_kl = masked_mean(torch.exp(log_ratio) - 1.0 - log_ratio, mask)
             clip_fraction = masked_mean(((torch.exp(log_ratio) - 1.0).abs() > self.cfg.clip).float(), mask)
-        return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss,
+        return {"objective": objective, "entropy_bonus": bonus, "policy_loss": policy_loss,
                 "entropy_query": entropy_query, "entropy_steer": entropy_steer, "approx_kl": approx_kl,
                 "clip_fraction": clip_fraction, "log_std": self.policy.log_std.detach(), **imitation}
-
-    def minibatch(self, rollout: MultiHeadRollout, seqs: EpisodeSequences, advantages: np.ndarray,
-                  returns: np.ndarray, kl_limit: float, pool=None) -> dict[str, torch.Tensor]:
-        """The losses of one minibatch and, unless approx_kl exceeds ``kl_limit``, the clipped
-        gradients of both networks from one backward through their sum (``pool`` unused: the
-        halves at once are RecurrentPPO's)."""
-        losses = self.losses(rollout, seqs, advantages, returns)
-        if float(losses["approx_kl"]) <= kl_limit:
-            losses["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.max_grad_norm)
-            torch.nn.utils.clip_grad_norm_(self.value_net.parameters(), self.cfg.max_grad_norm)
-        return losses
 
 
 # -- the player ------------------------------------------------------------------------------------
@@ -339,10 +326,10 @@ class MultiHeadPPOPlayer(LearningPlayer):
                              valid=valid, bootstrap_value=boot, pre_steer=pre, steer_logp=logp_u)
         super().observe(obs, steer, query, reward, next_obs, terminated, truncated, episode_starts, valid)
 
-    def learn(self, obs: np.ndarray) -> list[tuple[str, dict]]:
+    def learn(self, obs: np.ndarray, pool=None) -> list[tuple[str, dict]]:
         done = []
         if self.rollout is not None and self.rollout.full:
-            done.append(self.timed("mhppo", lambda: self.mhppo.update(self.rollout, self.mhppo.value(obs))))
+            done.append(self.timed("mhppo", lambda: self.mhppo.update(self.rollout, self.mhppo.value(obs), pool)))
             self.rollout = self.mhppo.new_rollout()
         return done + super().learn(obs)
 

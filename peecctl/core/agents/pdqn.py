@@ -346,7 +346,7 @@ class PDQNPlayer(LearningPlayer):
                         episode_starts, valid=valid)
         super().observe(obs, steer, query, reward, next_obs, terminated, truncated, episode_starts, valid)
 
-    def learn(self, obs: np.ndarray) -> list[tuple[str, dict]]:
+    def learn(self, obs: np.ndarray, pool=None) -> list[tuple[str, dict]]:
         done = []
         td3 = self.agent.td3
         if self.transitions >= max(td3.warmup_steps, 1):

@@ -63,7 +63,6 @@ class LearningPlayer:
         self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
         self.transitions = 0  # valid transitions observed so far (all lanes)
         self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates
-        self.update_pool = None  # threads an update may split its independent halves onto (set by co-training)
 
     @property
     def modules(self) -> dict:
@@ -121,8 +120,9 @@ class LearningPlayer:
         """Store one step of experience of every lane (arrays (B, ...))."""
         self.transitions += int(np.asarray(valid).sum())
 
-    def learn(self, obs: np.ndarray) -> list[tuple[str, dict]]:
-        """Run the updates that are due; ``obs`` the internal states the next step acts on.
+    def learn(self, obs: np.ndarray, pool=None) -> list[tuple[str, dict]]:
+        """Run the updates that are due; ``obs`` the internal states the next step acts on;
+        ``pool`` threads an update may run its independent halves on (PPO's policy and value).
         Returns ``(module name, losses)`` for each update made."""
         model = self.opponent_model
         return [self.timed("opponent_model", model.update)] if model is not None and model.ready else []

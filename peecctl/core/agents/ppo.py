@@ -320,8 +320,9 @@ class RecurrentPPO:
     def policy_losses(self, rollout: RolloutBuffer, seqs: EpisodeSequences, advantages: np.ndarray,
                       inputs=None) -> dict[str, torch.Tensor]:
         """The policy's half of the losses of ``seqs``: the clipped surrogate, the entropy, the
-        imitation term (when on), approx_kl and clip_fraction, and ``objective``, what the policy's
-        gradients come from (surrogate - entropy bonus + imitation)."""
+        imitation term (when on), approx_kl and clip_fraction, ``entropy_bonus`` (entropy_coef x
+        entropy) and ``objective``, what the policy's gradients come from (surrogate - entropy
+        bonus + imitation)."""
         obs, mask, t = inputs or self._inputs(rollout, seqs)
         with autocast(self.device, self.config.amp):
             logits = self.policy(obs, self._initial_state(rollout.initial_hidden[0], seqs))[0][..., 0].float()
@@ -329,13 +330,13 @@ class RecurrentPPO:
         logp = bernoulli_log_prob(logits, actions)
         policy_loss = clipped_policy_loss(logp, old_logp, t(advantages), mask, self.cfg.clip)
         entropy = masked_mean(bernoulli_entropy(logits), mask)
-        objective, imitation = self.with_imitation(policy_loss - self.cfg.entropy_coef * entropy,
-                                                   logits, rollout, seqs, mask)
+        bonus = self.cfg.entropy_coef * entropy
+        objective, imitation = self.with_imitation(policy_loss - bonus, logits, rollout, seqs, mask)
         with torch.no_grad():
             log_ratio = logp - old_logp
             approx_kl = masked_mean(torch.exp(log_ratio) - 1.0 - log_ratio, mask)
             clip_fraction = masked_mean(((torch.exp(log_ratio) - 1.0).abs() > self.cfg.clip).float(), mask)
-        return {"objective": objective, "policy_loss": policy_loss, "entropy": entropy,
+        return {"objective": objective, "entropy_bonus": bonus, "policy_loss": policy_loss, "entropy": entropy,
                 "approx_kl": approx_kl, "clip_fraction": clip_fraction, **imitation}
 
     def value_losses(self, rollout: RolloutBuffer, seqs: EpisodeSequences, returns: np.ndarray,
@@ -349,11 +350,11 @@ class RecurrentPPO:
 
     def merged(self, policy: dict, value: dict) -> dict[str, torch.Tensor]:
         """The two halves' statistics, and ``loss`` = policy_loss + value_coef x value_loss -
-        entropy_coef x entropy (+ imitation x BCE), the sum the update descends."""
-        loss = policy["policy_loss"] + value["objective"] - self.cfg.entropy_coef * policy["entropy"]
+        entropy bonus (+ imitation x BCE), the sum the update descends."""
+        loss = policy["policy_loss"] + value["objective"] - policy["entropy_bonus"]
         if "imitation" in policy:
             loss = loss + self.cfg.imitation * policy["imitation"]
-        stats = {k: v for k, v in {**policy, **value}.items() if k != "objective"}
+        stats = {k: v for k, v in {**policy, **value}.items() if k not in ("objective", "entropy_bonus")}
         return {"loss": loss, **stats}
 
     def losses(self, rollout: RolloutBuffer, seqs: EpisodeSequences, advantages: np.ndarray,

@@ -85,7 +85,7 @@ class ShadowPlayer(LearningPlayer):
                              valid=valid, bootstrap_value=boot)
         super().observe(obs, steer, query, reward, next_obs, terminated, truncated, episode_starts, valid)
 
-    def learn(self, obs: np.ndarray) -> list[tuple[str, dict]]:
+    def learn(self, obs: np.ndarray, pool=None) -> list[tuple[str, dict]]:
         done = []
         td3 = self.agent.td3
         if self.transitions >= max(td3.warmup_steps, 1):
@@ -94,7 +94,7 @@ class ShadowPlayer(LearningPlayer):
                 done.append(self.timed("navigation", lambda: self.navigation.update(self.navigation.sample(self.replay))))
                 self.td3_updates += 1
         if self.rollout is not None and self.rollout.full:
-            done.append(self.timed("query", lambda: self.query.update(self.rollout, self.query.value(obs), self.update_pool)))
+            done.append(self.timed("query", lambda: self.query.update(self.rollout, self.query.value(obs), pool)))
             self.rollout = self.query.new_rollout()
         return done + super().learn(obs)
 
