@@ -93,10 +93,16 @@ def test_information_shaping_changes_only_the_pursuers_learning_rewards(tiny_con
 
 
 def test_the_shot_penalty_costs_only_the_pursuers_learners_and_only_when_shot(tiny_config):
-    from peecctl.core.config import PEECConfig
+    from peecctl.commands.train import profile_file
+    from peecctl.core.config import PEECConfig, flatten, load_config
 
-    assert PEECConfig().agents.pursuer.shot_penalty == 0.0  # SPEC's -100 unless a recipe says otherwise
-    asks = ["agents.pursuer.ppo.initial_query_probability=0.9", "game.shooting_radius=[300, 300]"]
+    # the default recipe's pursuer learners see -500 when shot (docs/learning.md); the quick profile and
+    # the paper's keep SPEC's -100, and the evader is never shot
+    assert PEECConfig().agents.pursuer.shot_penalty == 400.0 and PEECConfig().agents.evader.shot_penalty == 0.0
+    for profile in ("quick", "paper"):
+        assert flatten(load_config(profile_file(profile)))["agents.pursuer.shot_penalty"] == 0.0
+    asks = ["agents.pursuer.ppo.initial_query_probability=0.9", "game.shooting_radius=[300, 300]",
+            "agents.pursuer.shot_penalty=0"]
     plain = CoTraining(tiny_config(*asks, episodes=64))
     penalised = CoTraining(tiny_config(*asks, "agents.pursuer.shot_penalty=900", episodes=64))
     seen_plain, seen_penalised = _rewards_seen(plain), _rewards_seen(penalised)

@@ -339,7 +339,8 @@ class AgentConfig:
 class AgentsConfig:
     """Both players' learners."""
 
-    pursuer: AgentConfig = _section(lambda: AgentConfig(features=PURSUER_FEATURES, td3=TD3Config(imitation=0.4)),
+    pursuer: AgentConfig = _section(lambda: AgentConfig(features=PURSUER_FEATURES, td3=TD3Config(imitation=0.4),
+                                                        shot_penalty=400.0),
                                     "the pursuer")
     evader: AgentConfig = _section(lambda: AgentConfig(features=EVADER_FEATURES, distance_shaping=300.0),
                                    "the evader")
