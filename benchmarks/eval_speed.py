@@ -24,9 +24,9 @@ import time
 
 import torch
 
-from peecctl.core.config import from_dict, load_config
-from peecctl.core.evaluation import evaluate
-from peecctl.core.methods import build_players
+from peecctl.core.experiments.evaluation import evaluate
+from peecctl.core.foundation.config import from_dict, load_config
+from peecctl.core.learning.methods import build_players
 
 
 def main() -> None:
@@ -46,11 +46,11 @@ def main() -> None:
                         help="the players act at once on two threads of half the threads each")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    import peecctl.core.rollout as rollout
+    import peecctl.core.simulation.rollout as rollout
 
     if args.players_at_once:
-        import peecctl.core.evaluation as evaluation
-        from peecctl.core.threads import player_pool
+        import peecctl.core.experiments.evaluation as evaluation
+        from peecctl.core.foundation.threads import player_pool
 
         pool, play = player_pool("cpu"), rollout.play_episodes
         evaluation.play_episodes = lambda *a, **k: play(*a, **k, pool=pool)
@@ -60,7 +60,7 @@ def main() -> None:
     if args.compact_fraction is not None:
         rollout.COMPACT_FRACTION = args.compact_fraction
     if args.run:
-        from peecctl.core.evaluation import stored_policy
+        from peecctl.core.experiments.evaluation import stored_policy
         from peecctl.core.store import Store
 
         store = Store(args.db)

@@ -21,9 +21,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from peecctl.core.config import GameConfig  # noqa: E402
-from peecctl.core.envs import PEECPursuerEnv  # noqa: E402
-from peecctl.core.game import PEECGame  # noqa: E402
+from peecctl.core.foundation.config import GameConfig  # noqa: E402
+from peecctl.core.simulation.envs import PEECPursuerEnv  # noqa: E402
+from peecctl.core.simulation.game import PEECGame  # noqa: E402
 
 
 def batched_steps_per_second(batch: int, seconds: float, resets: bool = True) -> float:

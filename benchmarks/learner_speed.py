@@ -23,16 +23,16 @@ import time
 import numpy as np
 import torch
 
-from peecctl.core.agents.networks import bf16_runs
-from peecctl.core.agents.opponent_model import OpponentModel
-from peecctl.core.agents.ppo import RecurrentPPO
-from peecctl.core.agents.replay import SequenceReplay
-from peecctl.core.agents.scripted import ScriptedEvader
-from peecctl.core.agents.td3 import RecurrentTD3
-from peecctl.core.config import AgentConfig, GameConfig
-from peecctl.core.game import CAPTURE, PEECGame
-from peecctl.core.mediator import FIELD, OBSERVATION_DIM, Mediator
-from peecctl.core.threads import player_threads
+from peecctl.core.foundation.config import AgentConfig, GameConfig
+from peecctl.core.foundation.threads import player_threads
+from peecctl.core.learning.agents.networks import bf16_runs
+from peecctl.core.learning.agents.opponent_model import OpponentModel
+from peecctl.core.learning.agents.ppo import RecurrentPPO
+from peecctl.core.learning.agents.replay import SequenceReplay
+from peecctl.core.learning.agents.td3 import RecurrentTD3
+from peecctl.core.simulation.game import CAPTURE, PEECGame
+from peecctl.core.simulation.mediator import FIELD, OBSERVATION_DIM, Mediator
+from peecctl.core.simulation.scripted import ScriptedEvader
 
 #: the update precisions this machine runs (bf16 only where its CPU runs bf16 LSTMs)
 AMPS = ("off", "bf16") if bf16_runs("cpu") else ("off",)

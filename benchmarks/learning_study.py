@@ -193,7 +193,7 @@ def budget_name(recipe: str, budget: float, seed: int) -> str:
 def recipe_config(recipe: Recipe, seed: int):
     """The config one run of ``recipe`` trains with (its episodes unbounded: the budget is CPU time)."""
     from peecctl.commands.train import profile_file
-    from peecctl.core.config import load_config
+    from peecctl.core.foundation.config import load_config
 
     base = load_config(profile_file("paper")) if recipe.paper_base else None
     if recipe.profile:
@@ -207,8 +207,8 @@ def train_budgeted(db: str, recipe: Recipe, seed: int, budget_min: float, experi
     """Train one run until its process has used ``budget_min`` CPU minutes; returns its id."""
     import torch
 
+    from peecctl.core.learning.training import CoTraining
     from peecctl.core.store import Store
-    from peecctl.core.training import CoTraining
 
     torch.set_num_threads(1)
     config = recipe_config(recipe, seed)
@@ -239,8 +239,8 @@ def _worker(args) -> str:
 
 def score(store, run_ids: list[str], episodes: int) -> dict:
     """The panel of each run (alone with the reference players), as plain numbers."""
-    from peecctl.core.crossplay import crossplay_runs
-    from peecctl.core.panel import analyze_panel, collect_panel
+    from peecctl.core.experiments.crossplay import crossplay_runs
+    from peecctl.core.experiments.panel import analyze_panel, collect_panel
 
     out = {}
     for run_id in run_ids:

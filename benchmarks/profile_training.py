@@ -16,8 +16,8 @@ import time
 
 import torch
 
-from peecctl.core.config import load_config
-from peecctl.core.training import CoTraining
+from peecctl.core.foundation.config import load_config
+from peecctl.core.learning.training import CoTraining
 
 ENTRY_POINTS = {
     "acting: step_players (game, mediator, every act and estimate)": "rollout.py:.*\\(step_players\\)",

@@ -9,7 +9,7 @@ in ``peecctl eval`` (``--query sampled``: q drawn from P(q = 1), as ``--set
 evaluation.query=sampled`` does), and prints the outcome rates and, per band of t - t0, how many
 steps fell there and the query policy's mean and largest P(q = 1). The greedy decision asks where
 P(q = 1) > 0.5, so a policy whose P(q = 1) rises with t - t0 but stays below 0.5 asks during
-training (sampled q) and never in evaluation (docs/learning.md). It also counts the units of the
+training (sampled q) and never in evaluation (docs/recipe.md). It also counts the units of the
 policy head's hidden layer that pass a gradient on some step (ReLU: positive; tanh: not saturated):
 where none does, P(q = 1) is a constant.
 """
@@ -21,10 +21,10 @@ import argparse
 import numpy as np
 import torch
 
-from peecctl.core.agents.reference import REFERENCE_EVADERS, reference_player
-from peecctl.core.evaluation import evaluation_seeds, load_players, stored_policy
-from peecctl.core.fields import FIELD
-from peecctl.core.rollout import play_episodes
+from peecctl.core.experiments.evaluation import evaluation_seeds, load_players, stored_policy
+from peecctl.core.simulation.fields import FIELD
+from peecctl.core.simulation.reference import REFERENCE_EVADERS, reference_player
+from peecctl.core.simulation.rollout import play_episodes
 from peecctl.core.store import Store
 
 BANDS = ((0, 20), (20, 50), (50, 100), (100, 150), (150, 300), (300, 1001))

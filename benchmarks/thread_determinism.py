@@ -16,8 +16,8 @@ import argparse
 import torch
 
 from peecctl.commands.train import profile_file
-from peecctl.core.config import load_config
-from peecctl.core.training import CoTraining, MemorySink
+from peecctl.core.foundation.config import load_config
+from peecctl.core.learning.training import CoTraining, MemorySink
 
 
 def train(threads: int, overrides: list[str], profile: str | None) -> dict:

@@ -38,9 +38,9 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 from game_throughput import batched_steps_per_second  # noqa: E402  (benchmarks/, beside this file)
 
-from peecctl.core.envs import EVADER_ID, PURSUER_ID  # noqa: E402  (importing it registers the ids)
-from peecctl.core.game import PEECGame  # noqa: E402
-from peecctl.core.mediator import Mediator, OpponentEstimate  # noqa: E402
+from peecctl.core.simulation.envs import EVADER_ID, PURSUER_ID  # noqa: E402  (importing it registers the ids)
+from peecctl.core.simulation.game import PEECGame  # noqa: E402
+from peecctl.core.simulation.mediator import Mediator, OpponentEstimate  # noqa: E402
 
 VIEW_BATCHES = (1024, 4096, 16384)
 MEDIATOR_BATCHES = (64, 256, 512)

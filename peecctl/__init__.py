@@ -6,6 +6,6 @@ Importing the package registers the Gymnasium ids ``peecctl/PEEC-Pursuer-v0`` an
 
 __version__ = "0.1.0"
 
-from peecctl.core import envs as _envs  # noqa: E402  (registers the Gymnasium ids)
+from peecctl.core.simulation import envs as _envs  # noqa: E402  (registers the Gymnasium ids)
 
 del _envs

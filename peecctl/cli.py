@@ -16,7 +16,7 @@ from peecctl.commands import panel as panel_cmd
 from peecctl.commands import report as report_cmd
 from peecctl.commands import train as train_cmd
 from peecctl.commands._common import AppState
-from peecctl.core.errors import PeecError
+from peecctl.core.foundation.errors import PeecError
 
 
 class PeecGroup(TyperGroup):

@@ -62,7 +62,7 @@ TINY_TRAINING = [
 
 @pytest.fixture
 def tiny_config():
-    from peecctl.core.config import load_config
+    from peecctl.core.foundation.config import load_config
 
     def make(*extra: str, episodes: int = 16):
         return load_config(None, [*TINY_TRAINING, f"training.episodes={episodes}", *extra])

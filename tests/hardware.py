@@ -2,6 +2,6 @@
 
 import pytest
 
-from peecctl.core.agents.networks import bf16_runs
+from peecctl.core.learning.agents.networks import bf16_runs
 
 needs_bf16 = pytest.mark.skipif(not bf16_runs("cpu"), reason="this CPU cannot run bf16 LSTMs (oneDNN needs AVX-512)")

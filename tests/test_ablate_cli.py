@@ -9,11 +9,16 @@ import pandas as pd
 import pytest
 
 from peecctl.commands.ablate import ablation_jobs
-from peecctl.core.ablation import ABLATIONS, CONFIGURATIONS, ablation_configs, detect_ablation
-from peecctl.core.config import PEECConfig, flatten, from_dict
-from peecctl.core.metrics import compute_metrics
+from peecctl.core.analysis.metrics import compute_metrics
+from peecctl.core.analysis.stats import fdr_bh, mann_whitney
+from peecctl.core.experiments.ablation import (
+    ABLATIONS,
+    CONFIGURATIONS,
+    ablation_configs,
+    detect_ablation,
+)
+from peecctl.core.foundation.config import PEECConfig, flatten, from_dict
 from peecctl.core.report import build_report, select_runs, write_report
-from peecctl.core.stats import fdr_bh, mann_whitney
 from peecctl.core.store import Store
 from tests.conftest import TINY_TRAINING
 

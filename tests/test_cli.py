@@ -3,7 +3,7 @@
 import json
 
 from peecctl import __version__
-from peecctl.core.config import PEECConfig, to_dict
+from peecctl.core.foundation.config import PEECConfig, to_dict
 
 
 def test_help_lists_the_commands(cli):

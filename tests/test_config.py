@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from peecctl.core.config import (
+from peecctl.core.foundation.config import (
     PEECConfig,
     config_hash,
     flatten,
@@ -12,7 +12,7 @@ from peecctl.core.config import (
     parse_override,
     to_dict,
 )
-from peecctl.core.errors import ConfigError
+from peecctl.core.foundation.errors import ConfigError
 
 
 def test_defaults_are_specs_values():
@@ -102,9 +102,9 @@ def test_flatten_and_hash():
 
 def test_the_quick_profile_is_the_default_recipe_at_small_sizes_with_its_measured_query_policy():
     """--profile quick changes sizes and schedule, and the query and evader fields measured at its
-    budget (docs/learning.md, quick-ppo4x, quick-ppo4x-eimitate, -tanh); every other field is the default recipe."""
+    budget (docs/recipe.md, quick-ppo4x, quick-ppo4x-eimitate, -tanh); every other field is the default recipe."""
     from peecctl.commands.train import profile_file
-    from peecctl.core.config import flatten, load_config
+    from peecctl.core.foundation.config import flatten, load_config
 
     quick, defaults = flatten(load_config(profile_file("quick"))), flatten(load_config(None))
     changed = {key: quick[key] for key in quick if quick[key] != defaults[key]}
@@ -121,7 +121,7 @@ def test_the_quick_profile_is_the_default_recipe_at_small_sizes_with_its_measure
 
 def test_the_paper_profile_holds_the_papers_table_field_by_field():
     from peecctl.commands.train import profile_file
-    from peecctl.core.config import flatten, load_config
+    from peecctl.core.foundation.config import flatten, load_config
 
     config = flatten(load_config(profile_file("paper")))
     table = {  # SPEC section 4: the paper's hyperparameter table, and its protocol

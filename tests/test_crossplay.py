@@ -14,8 +14,8 @@ import pandas as pd
 import pytest
 import torch
 
-from peecctl.core.config import from_dict
-from peecctl.core.evaluation import evaluation_seeds
+from peecctl.core.experiments.evaluation import evaluation_seeds
+from peecctl.core.foundation.config import from_dict
 from peecctl.core.store import Store
 from tests.conftest import TINY_TRAINING
 
@@ -114,8 +114,8 @@ def test_every_pair_plays_the_same_seeds_and_the_matrices_add_up(cli, store_copy
 
 
 def test_an_off_diagonal_pair_plays_the_other_runs_evader(cli, store_copy):
-    from peecctl.core.crossplay import pair_players
-    from peecctl.core.serialization import unpack
+    from peecctl.core.experiments.crossplay import pair_players
+    from peecctl.core.foundation.serialization import unpack
     from peecctl.core.store.checkpoints import load_checkpoint
 
     db, (a, b) = store_copy

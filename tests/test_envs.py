@@ -8,10 +8,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import peecctl  # noqa: F401  (registers the ids)
-from peecctl.core import envs
-from peecctl.core.envs import EVADER_ID, PURSUER_ID, HybridActionToBox
-from peecctl.core.game import PEECGame
-from peecctl.core.mediator import FIELD
+from peecctl.core.simulation import envs
+from peecctl.core.simulation.envs import EVADER_ID, PURSUER_ID, HybridActionToBox
+from peecctl.core.simulation.game import PEECGame
+from peecctl.core.simulation.mediator import FIELD
 
 
 @pytest.mark.parametrize("env_id", [PURSUER_ID, EVADER_ID])

@@ -4,11 +4,11 @@ elsewhere; bf16 where it cannot run is refused before anything is stored; fp32 e
 import numpy as np
 import pytest
 
-from peecctl.core.agents import networks
-from peecctl.core.agents.networks import bf16_runs, precision
-from peecctl.core.errors import UsageError
-from peecctl.core.evaluation import evaluate
-from peecctl.core.methods import build_players
+from peecctl.core.experiments.evaluation import evaluate
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.learning.agents import networks
+from peecctl.core.learning.agents.networks import bf16_runs, precision
+from peecctl.core.learning.methods import build_players
 from peecctl.core.store import Store
 from tests.hardware import needs_bf16
 
@@ -114,7 +114,7 @@ def test_validation_plays_in_the_precision_of_evaluation_and_training_episodes_i
     plays in), while training episodes act in fp32 whatever the updates use."""
     import torch
 
-    from peecctl.core.training import CoTraining, MemorySink
+    from peecctl.core.learning.training import CoTraining, MemorySink
 
     trainer = CoTraining(tiny_config(f"evaluation.amp={amp}", episodes=4))
     seen = {"validation": set(), "training": set()}

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from peecctl.core.agents.rules import observation_uniforms
-from peecctl.core.evaluation import SAMPLED_QUERY_SEED, evaluate
-from peecctl.core.mediator import OBSERVATION_DIM
-from peecctl.core.methods import build_players
+from peecctl.core.experiments.evaluation import SAMPLED_QUERY_SEED, evaluate
+from peecctl.core.learning.methods import build_players
+from peecctl.core.simulation.mediator import OBSERVATION_DIM
+from peecctl.core.simulation.rules import observation_uniforms
 
 
 def constant_query_probability(player, p: float) -> None:
@@ -90,7 +90,7 @@ def test_sampled_evaluation_is_its_own_reproducible_set(tiny_config):
 
 
 def test_an_unknown_query_mode_is_refused(tiny_config):
-    from peecctl.core.errors import UsageError
+    from peecctl.core.foundation.errors import UsageError
 
     config = tiny_config()
     with pytest.raises(UsageError, match="evaluation.query"):
@@ -98,7 +98,7 @@ def test_an_unknown_query_mode_is_refused(tiny_config):
 
 
 def test_crossplay_builds_the_pursuer_as_its_runs_evaluation_query_says(tiny_config):
-    from peecctl.core.crossplay import pair_players
+    from peecctl.core.experiments.crossplay import pair_players
 
     greedy, sampled = tiny_config(), tiny_config("evaluation.query=sampled")
     state = shadow_state(greedy, 0.3)

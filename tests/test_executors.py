@@ -13,10 +13,8 @@ from dataclasses import replace
 import pandas as pd
 import pytest
 
-from peecctl.core.config import from_dict, load_config, to_dict
-from peecctl.core.errors import UsageError
-from peecctl.core.evaluation import load_players
-from peecctl.core.executors import (
+from peecctl.core.experiments.evaluation import load_players
+from peecctl.core.experiments.executors import (
     Executor,
     Job,
     LocalExecutor,
@@ -30,7 +28,9 @@ from peecctl.core.executors import (
     running_text,
     sweep_jobs,
 )
-from peecctl.core.serialization import unpack
+from peecctl.core.foundation.config import from_dict, load_config, to_dict
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.foundation.serialization import unpack
 from peecctl.core.store import Store
 from tests.conftest import TINY_TRAINING
 
@@ -291,7 +291,7 @@ def test_executor_options_are_checked(monkeypatch):
 
 @pytest.mark.skipif(not HAS_RAY, reason="ray is not installed (pip install 'peecctl[ray]')")
 def test_ray_executor_runs_the_same_sweep_with_the_same_rows(swept, tmp_path):
-    from peecctl.core.executors import RayExecutor
+    from peecctl.core.experiments.executors import RayExecutor
 
     store, jobs, _ = swept
     other = Store(str(tmp_path / "ray.db"))

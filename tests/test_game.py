@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
-from peecctl.core.config import GameConfig, PEECConfig, RewardConfig
-from peecctl.core.game import CAPTURE, RUNNING, SHOT, TIMEOUT, PEECGame, wrap_angle
-from peecctl.core.mediator import Mediator
+from peecctl.core.foundation.config import GameConfig, PEECConfig, RewardConfig
+from peecctl.core.simulation.game import CAPTURE, RUNNING, SHOT, TIMEOUT, PEECGame, wrap_angle
+from peecctl.core.simulation.mediator import Mediator
+from peecctl.core.simulation.scripted import ScriptedEvader, ScriptedPursuer
 
 V_REF = GameConfig().reference_speed
 U = GameConfig().lateral_acceleration

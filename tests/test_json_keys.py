@@ -24,7 +24,7 @@ import torch
 from typer.testing import CliRunner
 
 from peecctl.commands._common import render
-from peecctl.core.metrics import METRIC_NAMES, UNDEFINED, format_value
+from peecctl.core.analysis.metrics import METRIC_NAMES, UNDEFINED, format_value
 from tests.conftest import TINY_TRAINING
 
 TINY = [a for s in TINY_TRAINING for a in ("--set", s)]

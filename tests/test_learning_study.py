@@ -18,7 +18,7 @@ def study():
 
 
 def _recipe_fields(study, name):
-    from peecctl.core.config import flatten
+    from peecctl.core.foundation.config import flatten
 
     config = flatten(study.recipe_config(study.RECIPES[name], seed=3))
     assert config["training.seed"] == 3 and config["training.torch_threads"] == 1
@@ -27,7 +27,7 @@ def _recipe_fields(study, name):
 
 def test_the_study_row_of_todays_quick_profile_is_that_profile_by_cpu_time(study):
     from peecctl.commands.train import profile_file
-    from peecctl.core.config import flatten, load_config
+    from peecctl.core.foundation.config import flatten, load_config
 
     profile = flatten(load_config(profile_file("quick")))
     row = _recipe_fields(study, "quick-ppo4x-eimitate-tanh")

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from peecctl.core.config import PEECConfig
-from peecctl.core.game import PEECGame
-from peecctl.core.mediator import (
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.simulation.game import PEECGame
+from peecctl.core.simulation.mediator import (
     FIELD,
     OBSERVATION_DIM,
     Mediator,

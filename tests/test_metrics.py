@@ -6,8 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from peecctl.core.errors import UsageError
-from peecctl.core.metrics import (
+from peecctl.core.analysis.metrics import (
     GROUPS,
     METRIC_GROUPS,
     METRIC_NAMES,
@@ -21,6 +20,7 @@ from peecctl.core.metrics import (
     metrics_frame,
     metrics_table,
 )
+from peecctl.core.foundation.errors import UsageError
 
 
 def four_episodes() -> pd.DataFrame:

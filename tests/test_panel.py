@@ -12,12 +12,12 @@ import pandas as pd
 import pytest
 import torch
 
-from peecctl.core.config import PEECConfig, from_dict
-from peecctl.core.crossplay import CrossplayRun
-from peecctl.core.evaluation import evaluate, evaluation_seeds
-from peecctl.core.panel import Cell, Panel, analyze_panel, panel_entrants
-from peecctl.core.serialization import unpack
-from peecctl.core.stats import fdr_bh
+from peecctl.core.analysis.stats import fdr_bh
+from peecctl.core.experiments.evaluation import evaluate, evaluation_seeds
+from peecctl.core.experiments.panel import Cell, Panel, analyze_panel, panel_entrants
+from peecctl.core.experiments.runs import StoredRun
+from peecctl.core.foundation.config import PEECConfig, from_dict
+from peecctl.core.foundation.serialization import unpack
 from peecctl.core.store import Store
 from peecctl.core.store.checkpoints import load_checkpoint
 from tests.conftest import TINY_TRAINING
@@ -195,7 +195,7 @@ def _records(wins: int, n: int = 400) -> pd.DataFrame:
 
 def test_the_verdict_names_the_strongest_reference_beaten_and_the_first_not_beaten():
     config = PEECConfig()
-    run = CrossplayRun("r1", "learned", "learned", "shadow", config, 100)
+    run = StoredRun("r1", "learned", "learned", "shadow", config, 100)
     pursuers, evaders = panel_entrants([run], ks=(0, 10, 40))
     # P_win per pursuer (rows: learned, k=0, k=10, k=40, oracle) against every evader (learned, flee, random)
     wins = {0: 200, 1: 40, 2: 120, 3: 330, 4: 390}

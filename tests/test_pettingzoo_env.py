@@ -11,8 +11,13 @@ pytest.importorskip("pettingzoo", reason="pettingzoo is not installed (pip insta
 
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, seed_test  # noqa: E402
 
-from peecctl.core.envs import EVADER_ID, PURSUER_ID, evader_action_space, pursuer_action_space  # noqa: E402
-from peecctl.core.game import PEECGame  # noqa: E402
+from peecctl.core.simulation.envs import (  # noqa: E402
+    EVADER_ID,
+    PURSUER_ID,
+    evader_action_space,
+    pursuer_action_space,
+)
+from peecctl.core.simulation.game import PEECGame  # noqa: E402
 from peecctl.envs import env, parallel_env  # noqa: E402
 
 #: PettingZoo's API test resets with ``options={"options": 1}``: warned about and ignored.

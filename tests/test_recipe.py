@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from peecctl.core.agents.reference import reference_steering
-from peecctl.core.config import PEECConfig, load_config
-from peecctl.core.errors import ConfigError
-from peecctl.core.features import derived_features, feature_columns, observation_dim
-from peecctl.core.game import PEECGame
-from peecctl.core.mediator import FIELD, OBSERVATION_DIM, Mediator
-from peecctl.core.methods import build_players
-from peecctl.core.training import CoTraining
+from peecctl.core.foundation.config import PEECConfig, load_config
+from peecctl.core.foundation.errors import ConfigError
+from peecctl.core.learning.methods import build_players
+from peecctl.core.learning.training import CoTraining
+from peecctl.core.simulation.features import derived_features, feature_columns, observation_dim
+from peecctl.core.simulation.game import PEECGame
+from peecctl.core.simulation.mediator import FIELD, OBSERVATION_DIM, Mediator
+from peecctl.core.simulation.reference import reference_steering
 
 GAME = PEECConfig().game
 
@@ -204,8 +204,8 @@ def test_a_uniform_warm_up_is_uniform(tiny_config):
 def test_imitation_pulls_the_actor_towards_the_reference_steering():
     """td3.imitation: the actor loss's behaviour-cloning term is the mean squared distance to the
     reference steering on the replayed observations, and training on it brings the actor there."""
-    from peecctl.core.agents.replay import SequenceReplay
-    from peecctl.core.agents.td3 import RecurrentTD3
+    from peecctl.core.learning.agents.replay import SequenceReplay
+    from peecctl.core.learning.agents.td3 import RecurrentTD3
 
     config = load_config(None, ["agents.pursuer.td3.imitation=10", "agents.pursuer.td3.policy_delay=1",
                                 "agents.pursuer.batch_size=16", "agents.pursuer.hidden_dim=32",
@@ -240,7 +240,7 @@ def test_imitation_defaults_to_the_pursuer_only_and_refuses_negative_weights():
 
 
 def test_the_reference_query_rule_asks_once_the_last_observation_is_period_steps_old():
-    from peecctl.core.agents.reference import reference_query
+    from peecctl.core.simulation.reference import reference_query
 
     obs = np.zeros((2, 3, OBSERVATION_DIM), np.float32)  # any leading shape: (L, N, obs_dim) as the PPO update's
     obs[..., FIELD["elapsed"]] = np.array([[0, 99, 100], [101, 250, 1000]]) / GAME.max_steps
@@ -270,8 +270,8 @@ def test_ppo_imitation_teaches_the_query_policy_the_reference_rule():
     """ppo.imitation: the loss's distillation term is the BCE to the reference rule on the rollout's
     observations, and updates on it turn a policy that asks with P 0.05 everywhere into one whose
     greedy decision asks exactly where the rule does (here where t - t0 >= 100 steps)."""
-    from peecctl.core.agents.ppo import RecurrentPPO
-    from peecctl.core.agents.reference import reference_query
+    from peecctl.core.learning.agents.ppo import RecurrentPPO
+    from peecctl.core.simulation.reference import reference_query
 
     config = load_config(None, ["agents.pursuer.ppo.imitation=5", "agents.pursuer.hidden_dim=32",
                                 "agents.pursuer.ppo.lr=0.003", "agents.pursuer.ppo.entropy_coef=0"])
@@ -294,8 +294,8 @@ def test_ppo_imitation_teaches_the_query_policy_the_reference_rule():
 def test_balanced_imitation_weighs_the_rules_rare_ask_targets_as_much_as_its_wait_targets():
     """ppo.imitation_balance: the term is the mean of the BCE over the "ask" steps and the mean over
     the "wait" steps (t - t0 0..110 steps here: "ask" targets are 10 % of the steps)."""
-    from peecctl.core.agents.ppo import RecurrentPPO
-    from peecctl.core.agents.reference import reference_query
+    from peecctl.core.learning.agents.ppo import RecurrentPPO
+    from peecctl.core.simulation.reference import reference_query
 
     assert PEECConfig().agents.pursuer.ppo.imitation_balance is False  # the default
     for balance in (False, True):
@@ -313,8 +313,8 @@ def test_balanced_imitation_weighs_the_rules_rare_ask_targets_as_much_as_its_wai
 
 
 def test_ppo_imitation_teaches_multihead_ppos_query_head_too():
-    from peecctl.core.agents.mhppo import MultiHeadPPO
-    from peecctl.core.agents.reference import reference_query
+    from peecctl.core.learning.agents.mhppo import MultiHeadPPO
+    from peecctl.core.simulation.reference import reference_query
 
     config = load_config(None, ["agents.pursuer.ppo.imitation=5", "agents.pursuer.hidden_dim=32",
                                 "agents.pursuer.ppo.lr=0.003", "agents.pursuer.ppo.entropy_coef=0", "method.name=mhppo"])
@@ -338,8 +338,8 @@ def test_ppo_imitation_default_and_range_checks():
 def test_ppo_lr_is_the_ppo_optimisers_learning_rate_and_moves_the_query_policy_faster():
     """ppo.lr: SHADOW's query PPO and MultiHead PPO step with it, the other learners with lr; the same
     update on the same rollout moves a policy with a 10x ppo.lr further (larger approx_kl next time)."""
-    from peecctl.core.agents.mhppo import MultiHeadPPO
-    from peecctl.core.agents.ppo import RecurrentPPO
+    from peecctl.core.learning.agents.mhppo import MultiHeadPPO
+    from peecctl.core.learning.agents.ppo import RecurrentPPO
 
     assert PEECConfig().agents.pursuer.ppo.lr == PEECConfig().agents.pursuer.lr == 3e-4
     with pytest.raises(ConfigError, match="ppo.lr"):
@@ -369,7 +369,7 @@ OPPONENTS = ["training.opponents.reference_episodes=8", "training.opponents.refe
 
 
 def test_lane_modes_follow_the_phase_and_the_fractions():
-    from peecctl.core.opponents import (
+    from peecctl.core.learning.opponents import (
         CO_TRAINED,
         VS_PAST_EVADER,
         VS_PAST_PURSUER,
@@ -406,7 +406,7 @@ def test_several_reference_players_are_a_list_checked_name_by_name():
 
 
 def test_several_reference_players_take_their_modes_lanes_in_turn():
-    from peecctl.core.opponents import (
+    from peecctl.core.learning.opponents import (
         CO_TRAINED,
         VS_REFERENCE_EVADER,
         VS_REFERENCE_PURSUER,
@@ -457,8 +457,8 @@ def test_a_learner_learns_only_in_the_lanes_it_plays(tiny_config):
 
 
 def test_past_opponents_are_the_recorded_checkpoints(tiny_config):
-    from peecctl.core.serialization import unpack
-    from peecctl.core.training import MemorySink
+    from peecctl.core.foundation.serialization import unpack
+    from peecctl.core.learning.training import MemorySink
 
     config = tiny_config(*OPPONENTS, episodes=40)
     trainer = CoTraining(config)

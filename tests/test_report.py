@@ -18,11 +18,9 @@ import pandas as pd
 import pytest
 import scipy.stats
 
-from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
-from peecctl.core.config import PEECConfig
-from peecctl.core.game import OUTCOME_NAMES, PEECGame
-from peecctl.core.mediator import Mediator
-from peecctl.core.metrics import compute_metrics
+from peecctl.core.analysis.metrics import compute_metrics
+from peecctl.core.analysis.stats import compare_models
+from peecctl.core.foundation.config import PEECConfig
 from peecctl.core.report import (
     Trajectory,
     build_report,
@@ -34,8 +32,10 @@ from peecctl.core.report import (
     select_runs,
     write_report,
 )
-from peecctl.core.rollout import ScriptedPlayer, play_episodes, step_players
-from peecctl.core.stats import compare_models
+from peecctl.core.simulation.game import OUTCOME_NAMES, PEECGame
+from peecctl.core.simulation.mediator import Mediator
+from peecctl.core.simulation.rollout import ScriptedPlayer, play_episodes, step_players
+from peecctl.core.simulation.scripted import ScriptedEvader, ScriptedPursuer
 from peecctl.core.store import Store
 
 N = 200

@@ -18,7 +18,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from peecctl.core.metrics import compute_metrics
+from peecctl.core.analysis.metrics import compute_metrics
+from peecctl.core.analysis.stats import iqm, stratified_bootstrap_ci
 from peecctl.core.report import (
     CURVE_METRICS,
     PHASE_MIN_POINTS,
@@ -28,7 +29,6 @@ from peecctl.core.report import (
     select_runs,
     write_report,
 )
-from peecctl.core.stats import iqm, stratified_bootstrap_ci
 from peecctl.core.store import Store
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -2,11 +2,11 @@
 
 import numpy as np
 
-from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
-from peecctl.core.config import PEECConfig
-from peecctl.core.mediator import OpponentEstimate
-from peecctl.core.rollout import ScriptedPlayer, play_episodes
-from peecctl.core.seeding import EVALUATION, TRAINING, VALIDATION, episode_seeds
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.foundation.seeding import EVALUATION, TRAINING, VALIDATION, episode_seeds
+from peecctl.core.simulation.mediator import OpponentEstimate
+from peecctl.core.simulation.rollout import ScriptedPlayer, play_episodes
+from peecctl.core.simulation.scripted import ScriptedEvader, ScriptedPursuer
 
 
 def test_seed_streams_are_deterministic_extendable_and_disjoint():
@@ -64,7 +64,7 @@ def test_the_opponent_model_predicts_before_seeing_the_answer_and_its_sigma_is_r
 
 
 def _play(monkeypatch, compact: bool, config, make_players, seeds):
-    import peecctl.core.rollout as rollout
+    import peecctl.core.simulation.rollout as rollout
 
     monkeypatch.setattr(rollout, "COMPACT_MIN_LANES", 8 if compact else 10**9)
     pursuer, evader = make_players()
@@ -87,7 +87,7 @@ def test_dropping_finished_episodes_from_the_batch_changes_no_record(monkeypatch
 
 
 def test_learned_players_keep_their_memory_when_the_batch_shrinks(monkeypatch, tiny_config):
-    from peecctl.core.methods import build_players
+    from peecctl.core.learning.methods import build_players
 
     config = tiny_config("game.horizon=300")
 
@@ -114,7 +114,7 @@ def test_players_acting_at_once_on_two_threads_play_the_same_episodes(tiny_confi
 
     import torch
 
-    from peecctl.core.methods import build_players
+    from peecctl.core.learning.methods import build_players
 
     config = tiny_config("game.horizon=200")
     threads = torch.get_num_threads()

@@ -9,13 +9,11 @@ import pytest
 import statsmodels.api as sm
 from statsmodels.stats.multitest import multipletests
 
-from peecctl.core.config import PEECConfig
-from peecctl.core.errors import UsageError
-from peecctl.core.sensitivity import (
+from peecctl.core.experiments.runs import StoredRun
+from peecctl.core.experiments.sensitivity import (
     CONTROL,
     PARAMETERS,
     QUERY,
-    RunInfo,
     Sweep,
     analyze_sweep,
     control_steps,
@@ -24,6 +22,8 @@ from peecctl.core.sensitivity import (
     sigma_windows,
     uncertainty_analysis,
 )
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.foundation.errors import UsageError
 from peecctl.core.store import Store
 from tests.conftest import TINY_TRAINING
 
@@ -60,7 +60,7 @@ def planted_sweep():
     config = PEECConfig()
     frames = {model: pd.concat([planted_episodes(rng, v, 120, s).assign(value=v) for v in values],
                                ignore_index=True) for model, s in slopes.items()}
-    runs = [RunInfo(f"run{i}", model, model, model, config, 0) for i, model in enumerate(slopes)]
+    runs = [StoredRun(f"run{i}", model, model, model, config, 0) for i, model in enumerate(slopes)]
     return Sweep(R_SH, values, runs, frames, pd.DataFrame())
 
 

@@ -5,7 +5,7 @@ import io
 import numpy as np
 import torch
 
-from peecctl.core.serialization import pack, unpack
+from peecctl.core.foundation.serialization import pack, unpack
 
 
 def test_numpy_state_round_trips_through_weights_only_load():

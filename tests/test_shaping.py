@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from peecctl.core.shaping import distance_shaping
-from peecctl.core.training import CoTraining
+from peecctl.core.learning.shaping import distance_shaping
+from peecctl.core.learning.training import CoTraining
 
 
 def test_shaping_matches_hand_values():
@@ -62,7 +62,7 @@ def test_shaping_changes_only_the_rewards_the_shaped_players_learners_see(tiny_c
 
 
 def test_information_shaping_pays_a_survived_query_at_once():
-    from peecctl.core.shaping import information_shaping
+    from peecctl.core.learning.shaping import information_shaping
 
     e0, e1 = np.array([300.0, 300.0, 50.0]), np.array([0.0, 310.0, 50.0])
     terminated = np.array([False, False, True])
@@ -72,7 +72,7 @@ def test_information_shaping_pays_a_survived_query_at_once():
 
 
 def test_information_shaping_changes_only_the_pursuers_learning_rewards(tiny_config):
-    from peecctl.core.shaping import estimate_error
+    from peecctl.core.learning.shaping import estimate_error
 
     plain = CoTraining(tiny_config(episodes=8))
     shaped = CoTraining(tiny_config("agents.pursuer.information_shaping=100", episodes=8))
@@ -94,9 +94,9 @@ def test_information_shaping_changes_only_the_pursuers_learning_rewards(tiny_con
 
 def test_the_shot_penalty_costs_only_the_pursuers_learners_and_only_when_shot(tiny_config):
     from peecctl.commands.train import profile_file
-    from peecctl.core.config import PEECConfig, flatten, load_config
+    from peecctl.core.foundation.config import PEECConfig, flatten, load_config
 
-    # the default recipe's pursuer learners see -500 when shot (docs/learning.md); the quick profile and
+    # the default recipe's pursuer learners see -500 when shot (docs/recipe.md); the quick profile and
     # the paper's keep SPEC's -100, and the evader is never shot
     assert PEECConfig().agents.pursuer.shot_penalty == 400.0 and PEECConfig().agents.evader.shot_penalty == 0.0
     for profile in ("quick", "paper"):

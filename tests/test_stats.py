@@ -9,9 +9,8 @@ import scipy.stats
 import statsmodels.api as sm
 from statsmodels.stats.multitest import multipletests
 
-from peecctl.core.errors import UsageError
-from peecctl.core.metrics import METRIC_NAMES, compute_metrics
-from peecctl.core.stats import (
+from peecctl.core.analysis.metrics import METRIC_NAMES, compute_metrics
+from peecctl.core.analysis.stats import (
     COMPARISON_COLUMNS,
     bootstrap_diff_ci,
     bootstrap_mean_ci,
@@ -29,6 +28,7 @@ from peecctl.core.stats import (
     sensitivity,
     stratified_bootstrap_ci,
 )
+from peecctl.core.foundation.errors import UsageError
 
 
 def synthetic_episodes(seed: int, n: int, p_capture: float, query_rate: float) -> pd.DataFrame:

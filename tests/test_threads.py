@@ -8,8 +8,8 @@ import time
 import pytest
 import torch
 
-from peecctl.core import threads
-from peecctl.core.threads import (
+from peecctl.core.foundation import threads
+from peecctl.core.foundation.threads import (
     PeecctlJob,
     choose_torch_threads,
     other_peecctl_jobs,
@@ -123,7 +123,7 @@ def test_train_takes_its_share_and_says_so_and_an_explicit_setting_wins(cli, tmp
 
 
 def test_a_local_sweep_gives_each_worker_its_share(monkeypatch):
-    from peecctl.core.executors import LocalExecutor
+    from peecctl.core.experiments.executors import LocalExecutor
 
     monkeypatch.setattr(threads.os, "cpu_count", lambda: 8)
     monkeypatch.setattr(threads, "other_peecctl_jobs", lambda: [])
@@ -141,7 +141,7 @@ def test_a_local_sweep_gives_each_worker_its_share(monkeypatch):
 def test_side_by_side_returns_both_results_in_order_with_or_without_a_pool():
     from concurrent.futures import ThreadPoolExecutor
 
-    from peecctl.core.threads import side_by_side
+    from peecctl.core.foundation.threads import side_by_side
 
     assert side_by_side(None, lambda: 1, lambda: "two") == (1, "two")
     with ThreadPoolExecutor(1) as pool:
@@ -153,7 +153,7 @@ def test_the_second_call_runs_under_the_callers_grad_mode_and_autocast():
     and compute in fp32 under a caller's no_grad and bf16 autocast."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from peecctl.core.threads import side_by_side
+    from peecctl.core.foundation.threads import side_by_side
 
     layer = torch.nn.Linear(4, 4)
     x = torch.ones(2, 4)
@@ -173,7 +173,7 @@ def test_the_second_call_runs_under_the_callers_grad_mode_and_autocast():
 def test_when_the_first_call_raises_the_second_has_finished():
     from concurrent.futures import ThreadPoolExecutor
 
-    from peecctl.core.threads import side_by_side
+    from peecctl.core.foundation.threads import side_by_side
 
     finished = []
 
@@ -191,7 +191,7 @@ def test_when_the_first_call_raises_the_second_has_finished():
 
 
 def test_the_player_pool_halves_the_torch_threads_and_is_none_on_one_thread_or_off_the_cpu():
-    from peecctl.core.threads import player_pool
+    from peecctl.core.foundation.threads import player_pool
 
     before = torch.get_num_threads()
     try:
@@ -213,7 +213,7 @@ def test_every_player_pool_thread_runs_on_the_jobs_share_of_threads_from_its_fir
     import ctypes
     from pathlib import Path
 
-    from peecctl.core.threads import player_pool
+    from peecctl.core.foundation.threads import player_pool
 
     lib = next(Path(torch.__file__).parent.joinpath("lib").glob("libgomp*.so*"), None)
     if lib is None:
@@ -231,7 +231,7 @@ def test_every_player_pool_thread_runs_on_the_jobs_share_of_threads_from_its_fir
 
 
 def test_player_threads_give_the_pool_for_the_block_and_put_the_threads_back():
-    from peecctl.core.threads import player_threads
+    from peecctl.core.foundation.threads import player_threads
 
     before = torch.get_num_threads()
     try:

@@ -10,8 +10,8 @@ import time
 import pytest
 import torch
 
-from peecctl.core.evaluation import load_players
-from peecctl.core.serialization import unpack
+from peecctl.core.experiments.evaluation import load_players
+from peecctl.core.foundation.serialization import unpack
 from peecctl.core.store import Store
 from peecctl.core.store.checkpoints import load_checkpoint
 from tests.conftest import TINY_TRAINING
@@ -36,7 +36,7 @@ def test_train_writes_a_finished_run_its_curve_and_a_checkpoint_that_loads(cli, 
     assert list(curve["episode"]) == [0, 8]
     state = unpack(load_checkpoint(store, run["id"]))
     assert state["episodes"] == 8
-    from peecctl.core.config import from_dict
+    from peecctl.core.foundation.config import from_dict
 
     players = load_players(from_dict(store.run(run["id"])["config"]), state)
     assert players["pursuer"].query is not None and players["evader"].opponent_model is not None
@@ -152,8 +152,8 @@ def test_resume_after_sigterm_matches_the_uninterrupted_run(cli, tmp_path):
 
 
 def test_report_replays_the_stored_episodes_for_its_trajectory_figure(cli, tmp_path):
-    from peecctl.core.config import from_dict
-    from peecctl.core.evaluation import replay_positions
+    from peecctl.core.experiments.evaluation import replay_positions
+    from peecctl.core.foundation.config import from_dict
 
     db = tmp_path / "runs.db"
     assert train(cli, db, "--episodes", 8, "--name", "a").exit_code == 0

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from peecctl.core.config import METHOD_NAMES, from_dict
-from peecctl.core.methods import LEARNED_BASELINES, method_label
+from peecctl.core.foundation.config import METHOD_NAMES, from_dict
+from peecctl.core.learning.methods import LEARNED_BASELINES, method_label
 from peecctl.core.store import Store
 from tests.conftest import TINY_TRAINING
 
@@ -69,8 +69,8 @@ def test_eval_experiment_and_report_label_every_periodic_run_by_k(cli, tmp_path)
 @pytest.mark.parametrize("method", [m for m in METHOD_NAMES if m in LEARNED_BASELINES or m == "shadow"])
 def test_every_learned_pursuer_acts_in_bf16_and_fp32_evaluation(tiny_config, method):
     """Evaluation acts under bf16 autocast by default: every player's outputs must leave as fp32 arrays."""
-    from peecctl.core.evaluation import evaluate
-    from peecctl.core.methods import build_players
+    from peecctl.core.experiments.evaluation import evaluate
+    from peecctl.core.learning.methods import build_players
 
     config = tiny_config(f"method.name={method}")
     players = build_players(config, learning=False)

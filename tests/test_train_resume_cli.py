@@ -13,8 +13,8 @@ from datetime import timedelta
 import pytest
 import sqlalchemy as sa
 
-from peecctl.core.errors import RunStillRunning
-from peecctl.core.executors import plan_sweep, run_sweep, sweep_jobs
+from peecctl.core.experiments.executors import plan_sweep, run_sweep, sweep_jobs
+from peecctl.core.foundation.errors import RunStillRunning
 from peecctl.core.store import Store
 from peecctl.core.store.models import Run
 from peecctl.core.store.store import utcnow
@@ -51,7 +51,7 @@ ARGS = [a for s in [*TINY_TRAINING, "training.parallel_episodes=4", "training.va
 # end on a fast machine or before the checkpoint on a slow one.
 CHILD = """
 import os, signal
-from peecctl.core.training import CoTraining
+from peecctl.core.learning.training import CoTraining
 save = CoTraining.save
 def save_then_hold(self, sink):
     save(self, sink)

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from peecctl.core.serialization import pack, unpack
-from peecctl.core.training import CoTraining, MemorySink, TrainingDiverged
+from peecctl.core.foundation.serialization import pack, unpack
+from peecctl.core.learning.training import CoTraining, MemorySink, TrainingDiverged
 from tests.training_checks import (
     assert_acts_alike,
     assert_same_parameters,
@@ -71,7 +71,7 @@ def test_an_exploding_loss_stops_the_run_naming_the_network(tiny_config):
 
 
 def test_a_policy_checkpoint_holds_only_the_acting_networks_and_acts_as_the_trained_players(tiny_config):
-    from peecctl.core.evaluation import load_players
+    from peecctl.core.experiments.evaluation import load_players
 
     config = tiny_config(episodes=8)
     trainer = CoTraining(config)

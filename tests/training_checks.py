@@ -5,8 +5,8 @@ import io
 import numpy as np
 import torch
 
-from peecctl.core.serialization import pack, unpack
-from peecctl.core.training import CoTraining, MemorySink
+from peecctl.core.foundation.serialization import pack, unpack
+from peecctl.core.learning.training import CoTraining, MemorySink
 
 
 def comparable(rows):

@@ -13,7 +13,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from peecctl.core.config import PEECConfig, load_config
+from peecctl.core.foundation.config import PEECConfig, load_config
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.foundation.threads import torch_threads
 
 #: Width of tables written to a pipe or file (a terminal uses its own width).
 WIDE_OUTPUT = 200
@@ -56,7 +58,8 @@ def open_store(ctx: typer.Context, db: str | None = None, artifacts: Path | None
     is ``Error: no database at PATH: ...`` (exit 2) and nothing is created, so a mistyped
     --db or $PEECCTL_DB cannot leave an empty second store behind.
     """
-    from peecctl.core.store import Store  # keeps SQLAlchemy out of commands that need no store
+    # lazy: SQLAlchemy loads only in commands that open a store
+    from peecctl.core.store import Store
 
     state = ctx.obj if isinstance(ctx.obj, AppState) else AppState()
     return Store(db or state.db, artifacts=artifacts or state.artifacts, create=create, check=check)
@@ -111,3 +114,35 @@ def render(rows: list[dict], *, as_json: bool, title: str | None = None, columns
     for row in cells:
         table.add_row(*row)
     Console(width=None if sys.stdout.isatty() else WIDE_OUTPUT).print(table)
+
+
+def resolve_device(device: str) -> str:
+    """``--device``: cpu, cuda (refused where torch sees no GPU) or auto (cuda where there is one)."""
+    # lazy: torch loads only in commands that play or train
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA GPU is visible to torch here; use --device cpu or auto")
+    if device not in ("cpu", "cuda"):
+        raise UsageError(f"--device {device!r}: choose cpu, cuda or auto")
+    return device
+
+
+_NOTICES_SHOWN: set[str] = set()
+
+
+def set_threads(cfg: PEECConfig) -> int:
+    """Torch's threads for this process: ``training.torch_threads``, or (0) this job's share of
+    the cores beside the other peecctl jobs of the host (``core.threads``), saying so on stderr
+    (once) when that is fewer than all cores."""
+    # lazy: torch loads only in commands that play or train
+    import torch
+
+    threads, notice = torch_threads(cfg.training.torch_threads)
+    if notice is not None and notice not in _NOTICES_SHOWN:
+        _NOTICES_SHOWN.add(notice)
+        typer.echo(notice, err=True)
+    torch.set_num_threads(threads)
+    return threads

@@ -2,7 +2,7 @@
 
 Each command trains and evaluates the four configurations (neither / pursuer only / evader
 only / both have the component) of one method, once per seed, as jobs of one experiment on the
-local or the Ray executor (:mod:`peecctl.core.executors`); ``peecctl report --experiment NAME``
+local or the Ray executor (:mod:`peecctl.core.experiments.executors`); ``peecctl report --experiment NAME``
 then renders them as the paper's ablation figures and tables.
 """
 
@@ -19,8 +19,9 @@ from peecctl.commands._common import (
     open_store,
     print_json,
     render,
+    resolve_device,
 )
-from peecctl.core.errors import UsageError
+from peecctl.core.foundation.errors import UsageError
 
 app = typer.Typer(
     help="The paper's ablations: four configurations of a component, trained, evaluated, one experiment.",
@@ -76,9 +77,10 @@ def ablation_jobs(kind: str, *, method: str = "shadow", episodes: int | None = N
                   profile: str | None = None, device: str = "cpu"):
     """The sweep's jobs: the four configurations of ablation ``kind`` on the resolved config
     (SPEC defaults, --profile, --config, --set, --episodes, the method), per seed."""
+    # lazy: the command's library loads when it runs, not when the CLI starts
     from peecctl.commands.train import training_config
-    from peecctl.core.ablation import ablation_configs, slug
-    from peecctl.core.executors import sweep_jobs
+    from peecctl.core.experiments.ablation import ablation_configs, slug
+    from peecctl.core.experiments.executors import sweep_jobs
 
     if method not in ABLATION_METHODS:
         raise UsageError(f"--method {method!r}: the ablations are of {', '.join(ABLATION_METHODS)}")
@@ -95,8 +97,8 @@ def ablation_jobs(kind: str, *, method: str = "shadow", episodes: int | None = N
 
 def _ablate(ctx: typer.Context, kind: str, *, method, episodes, eval_episodes, eval_seed, experiment, seeds, executor,
             address, workers, config, set_, profile, resume, device, db, as_json) -> None:
-    from peecctl.commands.train import resolve_device
-    from peecctl.core.executors import (
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.executors import (
         SweepInterrupted,
         check_executor,
         make_executor,

@@ -12,7 +12,7 @@ from peecctl.commands._common import (
     render,
     resolve_config,
 )
-from peecctl.core.config import describe, to_dict
+from peecctl.core.foundation.config import describe, to_dict
 
 app = typer.Typer(help="Inspect the configuration.", no_args_is_help=True)
 

@@ -1,6 +1,6 @@
 """``peecctl crossplay``: every pursuer of an experiment's runs against every trained evader.
 
-The analysis lives in :mod:`peecctl.core.crossplay`; this module parses options, reports
+The analysis lives in :mod:`peecctl.core.experiments.crossplay`; this module parses options, reports
 progress on stderr and renders the result (a Rich table, ``--json``, ``--out`` markdown).
 """
 
@@ -11,8 +11,16 @@ from typing import Annotated
 
 import typer
 
-from peecctl.commands._common import DbOption, JsonFlag, open_store, print_json, render
-from peecctl.core.errors import UsageError
+from peecctl.commands._common import (
+    DbOption,
+    JsonFlag,
+    open_store,
+    print_json,
+    render,
+    resolve_device,
+    set_threads,
+)
+from peecctl.core.foundation.errors import UsageError
 
 
 def crossplay(
@@ -36,18 +44,17 @@ def crossplay(
     the pursuer's run (crossplay-n500-s20240601+evader=RUN; the diagonal as heldout-...) and
     reused by later calls unless --force.
     """
-    from peecctl.commands.train import resolve_device, set_threads
-    from peecctl.core.crossplay import (
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.analysis.metrics import format_metric, format_value
+    from peecctl.core.experiments.crossplay import (
         analyze_crossplay,
         collect_crossplay,
         common_setting,
-        crossplay_json,
         crossplay_runs,
         select_crossplay_runs,
-        write_crossplay_report,
     )
-    from peecctl.core.metrics import format_metric, format_value
-    from peecctl.core.report import check_output
+    from peecctl.core.report.crossplay_page import crossplay_json, write_crossplay_report
+    from peecctl.core.report.output import check_output
     from peecctl.core.store.engine import display_url
 
     if episodes is not None and episodes < 1:

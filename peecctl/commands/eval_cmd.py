@@ -7,9 +7,17 @@ from typing import Annotated
 
 import typer
 
-from peecctl.commands._common import JsonFlag, SetOverrides, open_store, print_json, render
-from peecctl.core.errors import UsageError
-from peecctl.core.metrics import METRIC_NAMES
+from peecctl.commands._common import (
+    JsonFlag,
+    SetOverrides,
+    open_store,
+    print_json,
+    render,
+    resolve_device,
+    set_threads,
+)
+from peecctl.core.analysis.metrics import METRIC_NAMES
+from peecctl.core.foundation.errors import UsageError
 
 #: The columns of the --experiment table (one row per run); --json has every metric of METRIC_NAMES.
 SUMMARY_METRICS = ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "T_len")
@@ -33,7 +41,6 @@ def evaluate_run(
     the evaluation set id names the seeds and overrides, and evaluating again replaces its rows.
     With --experiment, every FINISHED run of the experiment is evaluated on the same set.
     """
-    from peecctl.commands.train import resolve_device
 
     if (run is None) == (experiment is None):
         raise UsageError("name one RUN or --experiment NAME")
@@ -68,10 +75,11 @@ def evaluate_run(
 
 def _evaluate_one(store, run_id: str, episodes, eval_seed, overrides, checkpoint: str, device: str):
     """Evaluate one run and store its records; returns (summary, metrics)."""
-    from peecctl.commands.train import set_threads
-    from peecctl.core.evaluation import choose_checkpoint, evaluate, stored_policy
-    from peecctl.core.methods import method_label
-    from peecctl.core.metrics import compute_metrics
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.analysis.metrics import compute_metrics
+    from peecctl.core.experiments.evalsets import EvalSetId
+    from peecctl.core.experiments.evaluation import choose_checkpoint, evaluate, stored_policy
+    from peecctl.core.learning.methods import method_label
 
     checkpoints = store.artifacts(run_id, kind="checkpoint")
     step = choose_checkpoint(checkpoints, store.metrics(run_id, key="validation/P_win"), checkpoint)
@@ -82,7 +90,7 @@ def _evaluate_one(store, run_id: str, episodes, eval_seed, overrides, checkpoint
                                  device=device)
     seconds = time.perf_counter() - tic
     if checkpoint != "latest":
-        eval_set = f"{eval_set}+checkpoint={step}"
+        eval_set = str(EvalSetId.parse(eval_set).with_(checkpoint=step))
     store.add_episodes(run_id, eval_set, records)
     metrics = compute_metrics(records, width=config.game.width)
     summary = {"run": run_id, "method": method_label(config), "eval_set": eval_set, "checkpoint": step,

@@ -1,6 +1,6 @@
 """``peecctl panel``: every learned player of some runs against the reference players of SPEC 4b.
 
-The analysis lives in :mod:`peecctl.core.panel`; this module parses options, reports progress
+The analysis lives in :mod:`peecctl.core.experiments.panel`; this module parses options, reports progress
 on stderr and renders the result (a Rich table and the verdicts, ``--json``, ``--out`` markdown).
 """
 
@@ -11,8 +11,16 @@ from typing import Annotated
 
 import typer
 
-from peecctl.commands._common import DbOption, JsonFlag, open_store, print_json, render
-from peecctl.core.errors import UsageError
+from peecctl.commands._common import (
+    DbOption,
+    JsonFlag,
+    open_store,
+    print_json,
+    render,
+    resolve_device,
+    set_threads,
+)
+from peecctl.core.foundation.errors import UsageError
 
 DEFAULT_KS = "0,10,20,40,100"
 
@@ -40,18 +48,13 @@ def panel(
     panel) and a verdict, the strongest reference it beats and the first it does not. Cells
     with a learned player are stored under its run and reused unless --force.
     """
-    from peecctl.commands.train import resolve_device, set_threads
-    from peecctl.core.agents.reference import parse_ks
-    from peecctl.core.crossplay import common_setting, crossplay_runs
-    from peecctl.core.metrics import format_metric
-    from peecctl.core.panel import (
-        analyze_panel,
-        collect_panel,
-        panel_json,
-        select_panel_runs,
-        write_panel_report,
-    )
-    from peecctl.core.report import check_output
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.analysis.metrics import format_metric
+    from peecctl.core.experiments.crossplay import common_setting, crossplay_runs
+    from peecctl.core.experiments.panel import analyze_panel, collect_panel, select_panel_runs
+    from peecctl.core.report.output import check_output
+    from peecctl.core.report.panel_page import panel_json, write_panel_report
+    from peecctl.core.simulation.reference import parse_ks
     from peecctl.core.store.engine import display_url
 
     periods = parse_ks(ks)

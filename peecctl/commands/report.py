@@ -38,7 +38,8 @@ def report(
 ) -> None:
     """Write a markdown report of the runs: Table 1, tests against the reference, a summary, the aggregate
     over seeds, training dynamics (validation curves with learning phases, cumulative rewards), figures."""
-    from peecctl.core.evaluation import replay_trajectories
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.evaluation import replay_trajectories
     from peecctl.core.report import (
         build_report,
         check_output,

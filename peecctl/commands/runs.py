@@ -16,7 +16,7 @@ from peecctl.commands._common import (
     print_json,
     render,
 )
-from peecctl.core.errors import UsageError
+from peecctl.core.foundation.errors import UsageError
 from peecctl.core.store.engine import display_url
 from peecctl.core.store.export import (
     frame_records,

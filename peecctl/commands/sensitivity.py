@@ -1,6 +1,6 @@
 """``peecctl sensitivity``: runs evaluated with r_sh or rho pinned at several values, and the sigma analysis.
 
-The analyses live in :mod:`peecctl.core.sensitivity`; this module parses options, reports
+The analyses live in :mod:`peecctl.core.experiments.sensitivity`; this module parses options, reports
 progress on stderr and renders the results (Rich tables, ``--json``, ``--out`` markdown).
 """
 
@@ -11,8 +11,16 @@ from typing import Annotated
 
 import typer
 
-from peecctl.commands._common import DbOption, JsonFlag, open_store, print_json, render
-from peecctl.core.errors import UsageError
+from peecctl.commands._common import (
+    DbOption,
+    JsonFlag,
+    open_store,
+    print_json,
+    render,
+    resolve_device,
+    set_threads,
+)
+from peecctl.core.foundation.errors import UsageError
 
 app = typer.Typer(
     help="Sensitivity analyses: metrics against the shooting radius or speed ratio, and the uncertainty sigma.",
@@ -30,7 +38,8 @@ EvalOverrides = Annotated[list[str] | None, typer.Option("--set", help="An evalu
 
 
 def _common_checks(episodes: int | None, eval_seed: int | None, out: Path | None) -> None:
-    from peecctl.core.report import check_output
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.report.output import check_output
 
     if episodes is not None and episodes < 1:
         raise UsageError("--episodes must be at least 1")
@@ -46,15 +55,14 @@ def _announce(text: str) -> None:
 
 def _sweep(ctx: typer.Context, name: str, runs: list[str], values: str | None, episodes, eval_seed, checkpoint,
            force, device, out, db, as_json, overrides) -> None:
-    from peecctl.commands.train import resolve_device, set_threads
-    from peecctl.core.sensitivity import (
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.sensitivity import (
         analyze_sweep,
         collect_sweep,
         parameter,
         parse_values,
-        sweep_json,
-        write_sweep_report,
     )
+    from peecctl.core.report.sensitivity_page import sweep_json, write_sweep_report
     from peecctl.core.store.engine import display_url
 
     param = parameter(name)
@@ -156,16 +164,15 @@ def uncertainty(
     on the step position for both (FDR across the two), and the OLS of the opponent model's
     prediction error on sigma and on t - t0 (FDR across the two).
     """
-    from peecctl.commands.train import resolve_device, set_threads
-    from peecctl.core.sensitivity import (
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.runs import stored_runs
+    from peecctl.core.experiments.sensitivity import (
         CONTROLS,
         QUERY_ANCHORS,
         held_out_records,
-        run_infos,
         uncertainty_analysis,
-        uncertainty_json,
-        write_uncertainty_report,
     )
+    from peecctl.core.report.sensitivity_page import uncertainty_json, write_uncertainty_report
     from peecctl.core.store.engine import display_url
 
     if window < 1:
@@ -187,10 +194,10 @@ def uncertainty(
         if eval_set not in stored:
             known = ", ".join(sorted(stored)) or "none"
             raise UsageError(f"run {run_id} has no evaluation set {eval_set!r}; it has {known}")
-        (info,) = run_infos(store, [run_id], checkpoint=None)
+        (info,) = stored_runs(store, [run_id], checkpoint=None)
         records, evaluated = store.episodes(run_id, eval_set=eval_set), False
     else:
-        (info,) = run_infos(store, [run_id], checkpoint)
+        (info,) = stored_runs(store, [run_id], checkpoint)
         if not info.config.agents.pursuer.opponent_model.enabled:
             raise UsageError(f"run {run_id} ({info.label}) has no pursuer opponent model "
                              "(agents.pursuer.opponent_model.enabled = false): it predicts no sigma")

@@ -14,9 +14,9 @@ from peecctl.commands._common import (
     render,
     resolve_config,
 )
-from peecctl.core.errors import UsageError
-from peecctl.core.simulation import outcome_summary
-from peecctl.core.simulation import simulate as simulate_episodes
+from peecctl.core.experiments.simulate import outcome_summary
+from peecctl.core.experiments.simulate import simulate as simulate_episodes
+from peecctl.core.foundation.errors import UsageError
 
 
 def simulate(

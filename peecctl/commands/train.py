@@ -23,9 +23,17 @@ from peecctl.commands._common import (
     open_store,
     print_json,
     render,
+    resolve_device,
+    set_threads,
 )
-from peecctl.core.config import METHOD_NAMES, PEECConfig, from_dict, load_config
-from peecctl.core.errors import UsageError
+from peecctl.core.foundation.config import (
+    METHOD_NAMES,
+    PEECConfig,
+    from_dict,
+    from_stored,
+    load_config,
+)
+from peecctl.core.foundation.errors import UsageError
 
 ALL = "all"
 METHODS = (*METHOD_NAMES, ALL)
@@ -40,18 +48,6 @@ def profile_file(name: str) -> Path:
     return Path(str(resources.files("peecctl") / "profiles" / f"{name}.toml"))
 
 
-def resolve_device(device: str) -> str:
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda" and not torch.cuda.is_available():
-        raise UsageError("--device cuda: no CUDA GPU is visible to torch here; use --device cpu or auto")
-    if device not in ("cpu", "cuda"):
-        raise UsageError(f"--device {device!r}: choose cpu, cuda or auto")
-    return device
-
-
 def training_config(profile: str | None, config_file: Path | None, overrides: list[str] | None,
                     episodes: int | None, seed: int | None, method: dict | None = None) -> PEECConfig:
     """SPEC's defaults, then the profile, then --config, then each --set, then --episodes and
@@ -63,25 +59,6 @@ def training_config(profile: str | None, config_file: Path | None, overrides: li
     return from_dict({"method": method}, cfg) if method else cfg
 
 
-_NOTICES_SHOWN: set[str] = set()
-
-
-def set_threads(cfg: PEECConfig) -> int:
-    """Torch's threads for this process: ``training.torch_threads``, or (0) this job's share of
-    the cores beside the other peecctl jobs of the host (``core.threads``), saying so on stderr
-    (once) when that is fewer than all cores."""
-    import torch
-
-    from peecctl.core.threads import torch_threads
-
-    threads, notice = torch_threads(cfg.training.torch_threads)
-    if notice is not None and notice not in _NOTICES_SHOWN:
-        _NOTICES_SHOWN.add(notice)
-        typer.echo(notice, err=True)
-    torch.set_num_threads(threads)
-    return threads
-
-
 def train(
     ctx: typer.Context,
     method: Annotated[str, typer.Argument(help="What to train: " + ", ".join(METHODS) + " (all: SHADOW and every baseline).")] = "shadow",
@@ -90,7 +67,7 @@ def train(
     k: Annotated[int | None, typer.Option("--k", help="periodic: query every K steps (default: method.k, 30).")] = None,
     config: ConfigFile = None,
     set_: SetOverrides = None,
-    profile: Annotated[str | None, typer.Option("--profile", help="A shipped preset: quick (a few minutes) or paper (exactly the paper's table; docs/learning.md).")] = None,
+    profile: Annotated[str | None, typer.Option("--profile", help="A shipped preset: quick (a few minutes) or paper (exactly the paper's table; docs/recipe.md).")] = None,
     name: Annotated[str | None, typer.Option("--name", help="Name of the run (default: METHOD-seedS-ID).")] = None,
     experiment: Annotated[str, typer.Option("--experiment", help="Experiment the run belongs to.")] = "default",
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "cpu",
@@ -99,7 +76,8 @@ def train(
     as_json: JsonFlag = False,
 ) -> None:
     """Co-train METHOD's pursuer and a SHADOW evader; the run, its curve and checkpoints go to the store."""
-    from peecctl.core.methods import table_methods
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.learning.methods import table_methods
 
     if method not in METHODS:
         raise UsageError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")
@@ -146,9 +124,10 @@ def train(
 def _train_one(store, cfg: PEECConfig | None, *, name: str | None = None, experiment: str = "default",
                device: str = "cpu", as_json: bool = False, resume: str | None = None) -> dict:
     """Train one run (or continue ``resume``) with a progress bar; returns its summary."""
-    from peecctl.core.methods import method_label
-    from peecctl.core.serialization import unpack
-    from peecctl.core.training import CoTraining
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.foundation.serialization import unpack
+    from peecctl.core.learning.methods import method_label
+    from peecctl.core.learning.training import CoTraining
 
     err = Console(stderr=True)
     if resume is not None:
@@ -159,7 +138,7 @@ def _train_one(store, cfg: PEECConfig | None, *, name: str | None = None, experi
         info = store.run(run_id)
         if info["status"] not in STOPPABLE:
             raise UsageError(f"run {run_id} is {info['status']}: only a KILLED or FAILED run can be resumed")
-        cfg = from_dict(info["config"])
+        cfg = from_stored(info["config"], info.get("config_schema"))  # as the run had it, not today's defaults
         set_threads(cfg)
         trainer = CoTraining(cfg, device)
         state = store.load_resume_state(run_id)

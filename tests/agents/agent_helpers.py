@@ -4,8 +4,8 @@ import dataclasses
 
 import numpy as np
 
-from peecctl.core.agents.replay import SequenceReplay
-from peecctl.core.config import AgentConfig
+from peecctl.core.foundation.config import AgentConfig
+from peecctl.core.learning.agents.replay import SequenceReplay
 
 
 def small_config(**changes) -> AgentConfig:

@@ -8,11 +8,11 @@ import pytest
 import torch
 from agent_helpers import small_config
 
-from peecctl.core.agents.hyar import HyARLearner, HyARPlayer
-from peecctl.core.agents.replay import SequenceReplay
-from peecctl.core.config import load_config
-from peecctl.core.serialization import pack, unpack
-from peecctl.core.training import CoTraining, MemorySink
+from peecctl.core.foundation.config import load_config
+from peecctl.core.foundation.serialization import pack, unpack
+from peecctl.core.learning.agents.hyar import HyARLearner, HyARPlayer
+from peecctl.core.learning.agents.replay import SequenceReplay
+from peecctl.core.learning.training import CoTraining, MemorySink
 from tests.conftest import TINY_TRAINING
 from tests.hardware import needs_bf16
 from tests.training_checks import (
@@ -280,7 +280,7 @@ def test_a_tiny_hyar_run_trains_the_pursuer(trained):
 
 
 def test_a_policy_checkpoint_holds_only_the_acting_networks_and_acts_as_the_trained_pursuer(trained):
-    from peecctl.core.evaluation import load_players
+    from peecctl.core.experiments.evaluation import load_players
 
     trainer, _, _ = trained
     policy = unpack(pack(trainer.policy_state_dict()))

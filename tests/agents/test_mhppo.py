@@ -7,18 +7,18 @@ import pytest
 import torch
 from agent_helpers import small_config
 
-from peecctl.core.agents.mhppo import (
+from peecctl.core.foundation.serialization import pack, unpack
+from peecctl.core.learning.agents.mhppo import (
     MultiHeadPPO,
     MultiHeadPPOPlayer,
     gaussian_entropy,
     squashed_gaussian_log_prob,
 )
-from peecctl.core.agents.networks import bf16_runs
-from peecctl.core.agents.ppo import bernoulli_log_prob
-from peecctl.core.agents.replay import split_into_sequences
-from peecctl.core.methods import build_pursuer
-from peecctl.core.serialization import pack, unpack
-from peecctl.core.training import CoTraining, MemorySink
+from peecctl.core.learning.agents.networks import bf16_runs
+from peecctl.core.learning.agents.ppo import bernoulli_log_prob
+from peecctl.core.learning.agents.replay import split_into_sequences
+from peecctl.core.learning.methods import build_pursuer
+from peecctl.core.learning.training import CoTraining, MemorySink
 from tests.training_checks import (
     assert_same_parameters,
     comparable,
@@ -236,7 +236,7 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(tiny_config):
 
 
 def test_a_policy_checkpoint_holds_only_the_actor_and_acts_as_the_trained_pursuer(tiny_config):
-    from peecctl.core.evaluation import load_players
+    from peecctl.core.experiments.evaluation import load_players
 
     config = tiny_config("method.name=mhppo", episodes=8)
     trainer = CoTraining(config)
@@ -273,7 +273,7 @@ def test_the_same_seed_gives_the_same_numbers_in_separate_ratio_mode(tiny_config
 
 @pytest.mark.parametrize("ratio", ["joint", "separate"])
 def test_the_actor_and_critic_halves_at_once_give_the_numbers_of_one_after_the_other(ratio):
-    from peecctl.core.threads import player_threads
+    from peecctl.core.foundation.threads import player_threads
 
     threads = torch.get_num_threads()
     torch.set_num_threads(2)

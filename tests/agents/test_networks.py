@@ -2,7 +2,7 @@
 
 import torch
 
-from peecctl.core.agents.networks import MemoryCore, QNet, SequenceNet, reset_lanes
+from peecctl.core.learning.agents.networks import MemoryCore, QNet, SequenceNet, reset_lanes
 
 
 def _core(memory="lstm", seed=0):

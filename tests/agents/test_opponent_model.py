@@ -5,11 +5,11 @@ import pytest
 import torch
 from agent_helpers import small_config
 
-from peecctl.core.agents.opponent_model import OpponentModel, opponent_model_loss
-from peecctl.core.agents.replay import split_into_sequences
-from peecctl.core.config import GameConfig
-from peecctl.core.game import PEECGame
-from peecctl.core.mediator import FIELD, Mediator
+from peecctl.core.foundation.config import GameConfig
+from peecctl.core.learning.agents.opponent_model import OpponentModel, opponent_model_loss
+from peecctl.core.learning.agents.replay import split_into_sequences
+from peecctl.core.simulation.game import PEECGame
+from peecctl.core.simulation.mediator import FIELD, Mediator
 
 GAME = GameConfig()
 

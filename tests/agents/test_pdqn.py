@@ -6,10 +6,15 @@ import pytest
 import torch
 from agent_helpers import fill, small_config
 
-from peecctl.core.agents.pdqn import REPLAY_ACTION_DIM, PDQNPlayer, RecurrentPDQN, invert_gradients
-from peecctl.core.agents.replay import SequenceBatch, SequenceReplay
-from peecctl.core.serialization import pack, unpack
-from peecctl.core.training import CoTraining, MemorySink
+from peecctl.core.foundation.serialization import pack, unpack
+from peecctl.core.learning.agents.pdqn import (
+    REPLAY_ACTION_DIM,
+    PDQNPlayer,
+    RecurrentPDQN,
+    invert_gradients,
+)
+from peecctl.core.learning.agents.replay import SequenceBatch, SequenceReplay
+from peecctl.core.learning.training import CoTraining, MemorySink
 from tests.hardware import needs_bf16
 from tests.training_checks import (
     assert_acts_alike,
@@ -338,7 +343,7 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(tiny_config):
     assert_same_parameters(uninterrupted.pursuer.pdqn.q_net, resumed.pursuer.pdqn.q_net)
 
 def test_a_policy_checkpoint_holds_the_acting_networks_and_acts_as_the_trained_pursuer(tiny_config):
-    from peecctl.core.evaluation import load_players
+    from peecctl.core.experiments.evaluation import load_players
 
     config = tiny_config("method.name=pdqn", episodes=8)
     trainer = CoTraining(config)

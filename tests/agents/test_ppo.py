@@ -5,14 +5,14 @@ import pytest
 import torch
 from agent_helpers import small_config
 
-from peecctl.core.agents.ppo import (
+from peecctl.core.learning.agents.ppo import (
     RecurrentPPO,
     RolloutBuffer,
     bernoulli_log_prob,
     clipped_policy_loss,
     compute_gae,
 )
-from peecctl.core.agents.replay import split_into_sequences
+from peecctl.core.learning.agents.replay import split_into_sequences
 
 OBS_DIM = 5
 
@@ -250,7 +250,7 @@ def test_a_kl_target_ends_the_update_early_and_keeps_the_policy_nearer_the_rollo
 
 
 def test_target_kl_defaults_to_off_and_refuses_negative_values():
-    from peecctl.core.config import ConfigError, load_config
+    from peecctl.core.foundation.config import ConfigError, load_config
 
     assert load_config(None, []).agents.pursuer.ppo.target_kl == 0.0
     with pytest.raises(ConfigError, match="target_kl"):
@@ -273,7 +273,7 @@ def _reference_update(agent: RecurrentPPO, rollout: RolloutBuffer, last) -> None
 
 @pytest.mark.parametrize("imitation", [0.0, 0.5])
 def test_the_policy_and_value_halves_at_once_give_the_numbers_of_one_backward_through_the_sum(imitation):
-    from peecctl.core.threads import player_threads
+    from peecctl.core.foundation.threads import player_threads
 
     config = small_config(ppo={"imitation": imitation})
     reference = lambda obs: (np.asarray(obs)[..., 0] > 0).astype(np.float32)  # noqa: E731

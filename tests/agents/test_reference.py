@@ -3,7 +3,12 @@
 import numpy as np
 import pytest
 
-from peecctl.core.agents.reference import (
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.foundation.seeding import EVALUATION, episode_seeds
+from peecctl.core.simulation.game import PEECGame
+from peecctl.core.simulation.mediator import FIELD, OBSERVATION_DIM, Mediator
+from peecctl.core.simulation.reference import (
     ORACLE,
     REFERENCE_EVADERS,
     OraclePursuer,
@@ -13,18 +18,13 @@ from peecctl.core.agents.reference import (
     reference_pursuer_names,
     reference_role,
 )
-from peecctl.core.agents.scripted import (
+from peecctl.core.simulation.rollout import ScriptedPlayer, play_episodes, step_players
+from peecctl.core.simulation.scripted import (
     RandomSteeringEvader,
     ScriptedEvader,
     ScriptedPursuer,
     steer_towards,
 )
-from peecctl.core.config import PEECConfig
-from peecctl.core.errors import UsageError
-from peecctl.core.game import PEECGame
-from peecctl.core.mediator import FIELD, OBSERVATION_DIM, Mediator
-from peecctl.core.rollout import ScriptedPlayer, play_episodes, step_players
-from peecctl.core.seeding import EVALUATION, episode_seeds
 
 SEEDS = episode_seeds(7, 60, EVALUATION)
 

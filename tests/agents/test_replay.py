@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from agent_helpers import fill
 
-from peecctl.core.agents.replay import SequenceReplay, split_into_sequences
+from peecctl.core.learning.agents.replay import SequenceReplay, split_into_sequences
 
 
 def test_sequences_lie_inside_one_episode_with_full_history_or_exactly_burn_in_steps_of_it():

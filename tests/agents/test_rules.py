@@ -3,11 +3,15 @@
 import numpy as np
 import pytest
 
-from peecctl.core.agents.rules import PeriodicCommunication, RandomCommunication, shot_probability
-from peecctl.core.config import load_config
-from peecctl.core.mediator import FIELD, OBSERVATION_DIM
-from peecctl.core.methods import build_players, method_label, table_methods
-from peecctl.core.rollout import play_episodes
+from peecctl.core.foundation.config import load_config
+from peecctl.core.learning.methods import build_players, method_label, table_methods
+from peecctl.core.simulation.mediator import FIELD, OBSERVATION_DIM
+from peecctl.core.simulation.rollout import play_episodes
+from peecctl.core.simulation.rules import (
+    PeriodicCommunication,
+    RandomCommunication,
+    shot_probability,
+)
 
 
 def observations(n: int, rng) -> np.ndarray:

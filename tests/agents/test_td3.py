@@ -7,8 +7,8 @@ import pytest
 import torch
 from agent_helpers import fill, small_config
 
-from peecctl.core.agents.replay import SequenceReplay
-from peecctl.core.agents.td3 import RecurrentTD3
+from peecctl.core.learning.agents.replay import SequenceReplay
+from peecctl.core.learning.agents.td3 import RecurrentTD3
 from tests.hardware import needs_bf16
 
 OBS_DIM = 6
@@ -217,7 +217,7 @@ def test_the_saturation_penalty_pulls_a_saturated_actor_back_into_the_range_of_t
 
 
 def test_the_saturation_penalty_is_zero_inside_the_margin():
-    from peecctl.core.agents.td3 import SATURATION_MARGIN, saturation_penalty
+    from peecctl.core.learning.agents.td3 import SATURATION_MARGIN, saturation_penalty
 
     pre = torch.tensor([-4.0, -2.5, 0.0, 1.0, 2.5, 3.0])
     expected = torch.tensor([(4.0 - SATURATION_MARGIN) ** 2, 0, 0, 0, 0, (3.0 - SATURATION_MARGIN) ** 2])

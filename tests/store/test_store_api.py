@@ -12,8 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from peecctl.core.config import PEECConfig, config_hash, flatten, load_config, to_dict
-from peecctl.core.errors import (
+from peecctl.core.foundation.config import PEECConfig, config_hash, flatten, load_config, to_dict
+from peecctl.core.foundation.errors import (
     AmbiguousRun,
     DatabaseMissing,
     RunNotFound,

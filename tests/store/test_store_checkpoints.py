@@ -7,7 +7,7 @@ import signal
 import pytest
 import torch
 
-from peecctl.core.errors import CheckpointError, UsageError
+from peecctl.core.foundation.errors import CheckpointError, UsageError
 from peecctl.core.store import file_sha256, find_checkpoint, load_checkpoint, save_checkpoint
 
 

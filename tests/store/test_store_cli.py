@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 import sqlalchemy as sa
 
-from peecctl.core.config import PEECConfig, to_dict
+from peecctl.core.foundation.config import CONFIG_SCHEMA, PEECConfig, to_dict
 from peecctl.core.store import Store, save_checkpoint
 from peecctl.core.store.export import frame_records, plain_value
 from peecctl.core.store.models import Run
@@ -116,6 +116,7 @@ def test_runs_show_json(cli, store, filled, db_path):
     assert shown == {
         **{k: run[k] for k in RUN_COLUMNS},
         "config": to_dict(PEECConfig()),
+        "config_schema": CONFIG_SCHEMA,
         "latest_metrics": [
             {"run_id": "5ad0aaaa0001", "key": "train/loss", "step": 2, "episode": None, "value": 1.5, "wall_time": 1001.0},
             {"run_id": "5ad0aaaa0001", "key": "val/P_win", "step": 250, "episode": 250, "value": 0.25, "wall_time": 1002.0},

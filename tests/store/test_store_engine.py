@@ -9,7 +9,7 @@ import time
 import pytest
 from sqlalchemy.exc import OperationalError
 
-from peecctl.core.errors import StoreError
+from peecctl.core.foundation.errors import StoreError
 from peecctl.core.store.engine import is_locked_error, retry_on_locked
 
 

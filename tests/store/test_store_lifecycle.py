@@ -12,7 +12,7 @@ from datetime import timedelta
 import pytest
 import sqlalchemy as sa
 
-from peecctl.core.errors import UsageError
+from peecctl.core.foundation.errors import UsageError
 from peecctl.core.store import RunStatus, Store
 from peecctl.core.store.models import Run
 from peecctl.core.store.store import utcnow

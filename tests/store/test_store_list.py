@@ -8,7 +8,7 @@ from datetime import datetime, timedelta
 import pytest
 import sqlalchemy as sa
 
-from peecctl.core.config import load_config
+from peecctl.core.foundation.config import load_config
 from peecctl.core.store.models import Run
 
 T0 = datetime(2024, 6, 1, 12, 0, 0)

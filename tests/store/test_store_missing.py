@@ -58,7 +58,7 @@ def test_db_upgrade_and_train_create_the_store_folder_and_all(cli, tmp_path):
     upgraded = tmp_path / "new" / "deeper" / "runs.db"
     result = cli("db", "upgrade", "--db", upgraded, "--json")
     assert result.exit_code == 0, result.output
-    assert json.loads(result.stdout)[0]["to"] == "0002" and upgraded.exists()
+    assert json.loads(result.stdout)[0]["to"] == "0003" and upgraded.exists()
 
     trained = tmp_path / "fresh" / "runs.db"
     tiny = [a for s in TINY_TRAINING for a in ("--set", s)]

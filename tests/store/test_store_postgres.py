@@ -11,8 +11,8 @@ from __future__ import annotations
 import pandas as pd
 import pytest
 
-from peecctl.core.config import load_config
-from peecctl.core.serialization import unpack
+from peecctl.core.foundation.config import load_config
+from peecctl.core.foundation.serialization import unpack
 from peecctl.core.store import RunStatus, Store
 from tests.conftest import TINY_TRAINING
 from tests.store.conftest import NO_POSTGRES, POSTGRES_URL, reset_postgres

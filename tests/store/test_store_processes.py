@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import sqlalchemy as sa
 
-from peecctl.core.errors import RunStillRunning
+from peecctl.core.foundation.errors import RunStillRunning
 from peecctl.core.store.models import Run
 from peecctl.core.store.processes import (
     PID_REUSE_SLACK_S,

@@ -10,7 +10,7 @@ import sqlalchemy as sa
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 
-from peecctl.core.errors import SchemaVersionError, StoreUnavailable
+from peecctl.core.foundation.errors import SchemaVersionError, StoreUnavailable
 from peecctl.core.store import Store, head_revision, upgrade
 from peecctl.core.store.engine import BUSY_TIMEOUT_MS, make_engine, resolve_url
 from peecctl.core.store.models import Base
@@ -28,8 +28,8 @@ def _columns(path, table: str) -> list[str]:
 
 
 def test_the_revisions_are_a_line_from_0001_to_the_head():
-    assert known_revisions() == ["0001", "0002"]
-    assert head_revision() == "0002"
+    assert known_revisions() == ["0001", "0002", "0003"]
+    assert head_revision() == "0003"
 
 
 def test_a_new_database_is_created_at_the_head(db_path):
@@ -93,10 +93,11 @@ def test_upgrade_from_the_first_version_keeps_every_row_and_adds_the_new_columns
     assert "sigma_pursuer" not in _columns(db_path, "episodes")
     _write_revision_0001_rows(db_path)
 
-    assert upgrade(url) == ("0001", "0002")
+    assert upgrade(url) == ("0001", "0003")
 
-    assert _revision(db_path) == "0002"
+    assert _revision(db_path) == "0003"
     assert {"sigma_pursuer", "sigma_evader", "extra"} <= set(_columns(db_path, "episodes"))
+    assert "config_schema" in _columns(db_path, "runs")
     with Store(db_path) as store:
         runs = store.runs()
         assert runs[["id", "name", "experiment", "method", "status", "seed"]].to_dict("records") == [
@@ -104,6 +105,7 @@ def test_upgrade_from_the_first_version_keeps_every_row_and_adds_the_new_columns
              "status": "FINISHED", "seed": 7}
         ]
         assert store.run("abc123abc123")["config"] == {"game": {"dt": 1.0}}
+        assert store.run("abc123abc123")["config_schema"] is None  # stored before configs had a schema
         assert store.metrics("abc123abc123")[["key", "step", "value"]].to_dict("records") == [
             {"key": "val/P_win", "step": 250, "value": 0.5}
         ]
@@ -120,7 +122,7 @@ def test_an_out_of_date_database_is_refused_with_the_command_that_fixes_it(db_pa
     with pytest.raises(SchemaVersionError) as err:
         Store(db_path)
     message = str(err.value)
-    assert "schema version 0001" in message and "needs 0002" in message
+    assert "schema version 0001" in message and "needs 0003" in message
     assert f"peecctl db upgrade --db {db_path}" in message
     assert err.value.exit_code == 2
     assert _revision(db_path) == "0001"  # opening never upgrades behind the user's back
@@ -156,7 +158,7 @@ def test_a_file_that_is_not_sqlite_is_refused_in_one_line(db_path):
 def test_cli_db_status_and_upgrade(cli, db_path):
     upgrade(resolve_url(db_path), "0001")
     assert cli.json("db", "status", "--db", db_path) == [
-        {"database": str(db_path), "revision": "0001", "head": "0002", "state": "behind"}
+        {"database": str(db_path), "revision": "0001", "head": "0003", "state": "behind"}
     ]
     refused = cli("runs", "list", "--db", db_path)
     assert refused.exit_code == 2
@@ -164,10 +166,10 @@ def test_cli_db_status_and_upgrade(cli, db_path):
     assert len(refused.stderr.strip().splitlines()) == 1
 
     assert cli.json("db", "upgrade", "--db", db_path) == [
-        {"database": str(db_path), "from": "0001", "to": "0002", "changed": True}
+        {"database": str(db_path), "from": "0001", "to": "0003", "changed": True}
     ]
     assert cli.json("db", "upgrade", "--db", db_path) == [
-        {"database": str(db_path), "from": "0002", "to": "0002", "changed": False}
+        {"database": str(db_path), "from": "0003", "to": "0003", "changed": False}
     ]
     listed = cli("runs", "list", "--db", db_path)
     assert listed.exit_code == 0, listed.output
@@ -189,9 +191,9 @@ def test_db_status_of_a_missing_database_creates_nothing(cli, tmp_path):
     assert result.exit_code == 2 and result.stdout == ""
     assert result.stderr == f"Error: no database at {path}: train a run first, or check --db / $PEECCTL_DB\n"
     assert not path.exists()
-    assert cli.json("db", "upgrade", "--db", path)[0]["to"] == "0002"  # what creates one
+    assert cli.json("db", "upgrade", "--db", path)[0]["to"] == "0003"  # what creates one
     assert cli.json("db", "status", "--db", path) == [
-        {"database": str(path), "revision": "0002", "head": "0002", "state": "current"}
+        {"database": str(path), "revision": "0003", "head": "0003", "state": "current"}
     ]
 
 

@@ -36,9 +36,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from peecctl.core.config import GameConfig
-from peecctl.core.errors import UsageError
-from peecctl.core.game import OUTCOME_NAMES
+from peecctl.core.foundation.config import GameConfig
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.simulation.game import OUTCOME_NAMES
 
 Z95 = 1.96  # SPEC section 6: the paper's "±" is 1.96 * standard error
 DEFAULT_WIDTH = GameConfig().width  # W (m); pass config.game.width when it differs

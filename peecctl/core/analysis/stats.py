@@ -21,14 +21,14 @@ import scipy.stats
 import statsmodels.api as sm
 from statsmodels.stats.multitest import multipletests
 
-from peecctl.core.errors import UsageError
-from peecctl.core.metrics import (
+from peecctl.core.analysis.metrics import (
     DEFAULT_WIDTH,
     METRIC_NAMES,
     compute_metrics,
     episode_values,
     metric_spec,
 )
+from peecctl.core.foundation.errors import UsageError
 
 N_BOOT = 2000
 ALPHA = 0.05
@@ -278,7 +278,7 @@ def compare_models(
     """The reference model against each other model, per metric: one table, one FDR family.
 
     Args:
-        episodes: model name -> its per-episode records (see :mod:`peecctl.core.metrics`);
+        episodes: model name -> its per-episode records (see :mod:`peecctl.core.analysis.metrics`);
             the other models' rows come out in this order.
         reference: the model every other one is compared with (SHADOW in the paper).
         metrics: metric names, default all of ``METRIC_NAMES``.
@@ -483,7 +483,7 @@ def sensitivity(
     for name in names:
         if not metric_spec(name).per_episode:
             raise UsageError(
-                f"{name} has no per-episode values; regress peecctl.core.metrics.metrics_by_bin(...) "
+                f"{name} has no per-episode values; regress peecctl.core.analysis.metrics.metrics_by_bin(...) "
                 "per-bin values on the bin mids with ols()"
             )
     rows = []

@@ -18,7 +18,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from peecctl.core.config import PEECConfig, from_dict
+from peecctl.core.foundation.config import PEECConfig, from_dict
 
 #: The four configurations, in the paper's order (the reference of the ablation tests is the first).
 CONFIGURATIONS = ("neither", "pursuer only", "evader only", "both")

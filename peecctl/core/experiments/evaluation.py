@@ -11,19 +11,27 @@ which seeds and overrides produced it, so re-running the same evaluation replace
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 import pandas as pd
 import torch
 
-from peecctl.core.agents.networks import autocast
-from peecctl.core.agents.player import LearningPlayer
-from peecctl.core.config import PEECConfig, flatten, from_dict, parse_override
-from peecctl.core.errors import UsageError
-from peecctl.core.methods import build_players
-from peecctl.core.rollout import play_episodes
-from peecctl.core.seeding import EVALUATION, episode_seeds
+from peecctl.core.analysis.trajectory import Trajectory
+from peecctl.core.experiments.evalsets import EvalSetId
+from peecctl.core.foundation.config import (
+    PEECConfig,
+    flatten,
+    from_dict,
+    from_stored,
+    parse_override,
+)
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.foundation.seeding import EVALUATION, episode_seeds
+from peecctl.core.foundation.serialization import unpack
+from peecctl.core.learning.agents.networks import autocast
+from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.methods import build_players
+from peecctl.core.simulation.rollout import play_episodes
+from peecctl.core.store.checkpoints import load_checkpoint
 
 #: Sections an evaluation may override: the game and the rewards, never the learners.
 EVALUATION_SECTIONS = ("game", "rewards")
@@ -59,13 +67,15 @@ def evaluation_config(run_config: PEECConfig, overrides: list[str] | tuple[str, 
     return config
 
 
-def evaluation_set_id(episodes: int, eval_seed: int, run_config: PEECConfig, config: PEECConfig) -> str:
-    """``heldout-n500-s20240601`` plus the settings that differ from the run's, e.g. ``+game.shooting_radius=50``."""
+def evaluation_set_id(episodes: int, eval_seed: int, run_config: PEECConfig, config: PEECConfig,
+                      kind: str = "heldout") -> EvalSetId:
+    """``heldout-n500-s20240601`` plus the settings of ``config`` that differ from the run's, e.g.
+    ``+game.shooting_radius=50`` (and ``evaluation.*`` settings that differ from the defaults)."""
     base, new = flatten(run_config), flatten(config)
-    changed = []
     defaults = flatten(PEECConfig())
     changed_keys = [k for k in new if k.split(".")[0] in EVALUATION_SECTIONS and new[k] != base[k]]
     changed_keys += [k for k in EVALUATION_KEYS if new[k] != defaults[k]]
+    changed = []
     for key in sorted(changed_keys):
         value = new[key]
         if isinstance(value, list) and value[0] == value[1]:
@@ -73,11 +83,7 @@ def evaluation_set_id(episodes: int, eval_seed: int, run_config: PEECConfig, con
         text = ",".join(f"{v:g}" for v in value) if isinstance(value, list) else (
             f"{value:g}" if isinstance(value, float) else str(value))
         changed.append(f"{key}={text}")
-    ident = f"heldout-n{episodes}-s{eval_seed}" + "".join(f"+{c}" for c in changed)
-    if len(ident) > 100:
-        digest = hashlib.sha256(ident.encode()).hexdigest()[:12]
-        ident = f"heldout-n{episodes}-s{eval_seed}+{digest}"
-    return ident
+    return EvalSetId(kind, episodes, eval_seed, tuple(changed))
 
 
 def evaluation_seeds(eval_seed: int, episodes: int) -> np.ndarray:
@@ -111,7 +117,7 @@ def evaluate(run_config: PEECConfig, policy_state: dict, *, episodes: int | None
     players = load_players(run_config, policy_state, device, query=config.evaluation.query)
     seeds = evaluation_seeds(eval_seed, episodes)
     records = play_held_out(config, seeds, players["pursuer"], players["evader"], device)
-    return evaluation_set_id(episodes, eval_seed, run_config, config), records
+    return str(evaluation_set_id(episodes, eval_seed, run_config, config)), records
 
 
 def play_held_out(config: PEECConfig, seeds, pursuer, evader, device="cpu") -> pd.DataFrame:
@@ -161,22 +167,22 @@ def choose_checkpoint(checkpoints: pd.DataFrame, curve: pd.DataFrame, which: str
 
 
 def stored_policy(store, run_id: str, step: int | None = None) -> tuple[PEECConfig, dict]:
-    """A stored run's config and the policy state of its checkpoint after ``step`` training
-    episodes (None: the latest), verified by sha256: what every evaluation of a run loads."""
-    from peecctl.core.serialization import unpack
-    from peecctl.core.store.checkpoints import load_checkpoint
+    """A stored run's config (as it ran, :func:`from_stored`) and the policy state of its
+    checkpoint after ``step`` training episodes (None: the latest), verified by sha256: what
+    every evaluation of a run loads."""
+    record = store.run(run_id)
+    config = from_stored(record["config"], record.get("config_schema"))
+    return config, unpack(load_checkpoint(store, run_id, step=step))
 
-    return from_dict(store.run(run_id)["config"]), unpack(load_checkpoint(store, run_id, step=step))
 
-
-def replay_trajectories(store, run_id: str, episodes: pd.DataFrame) -> list:
+def replay_trajectories(store, run_id: str, episodes: pd.DataFrame) -> list[Trajectory]:
     """The report's example trajectories: ``episodes`` (stored records of ``run_id``) replayed
-    with the run's latest policies. Episodes of a ``+checkpoint=N`` evaluation set replay with that checkpoint."""
-    from peecctl.core.report import Trajectory
-
+    with the policies that played them: the run's latest, or the checkpoint and query rule its
+    evaluation set names."""
     eval_set = str(episodes["eval_set"].iloc[0]) if "eval_set" in episodes and len(episodes) else ""
-    step = int(eval_set.rsplit("+checkpoint=", 1)[1]) if "+checkpoint=" in eval_set else None
-    query = "sampled" if "+evaluation.query=sampled" in eval_set else "greedy"
+    ident = EvalSetId.read(eval_set)
+    step = ident.checkpoint if ident is not None else None
+    query = ident.query if ident is not None else "greedy"
     config, state = stored_policy(store, run_id, step)
     config = from_dict({"evaluation": {"query": query}}, config)
     played = replay_positions(config, state, episodes.reset_index(drop=True))

@@ -3,7 +3,7 @@
 A :class:`Job` is one configuration to co-train and evaluate: a name unique in its experiment
 (``pursuer-only-seed1``), the resolved config as a nested dict, the held-out evaluation's size
 and seed. :func:`run_job` only computes: it co-trains with ``CoTraining(config).run(MemorySink())``,
-evaluates the final policies on the held-out set (:func:`peecctl.core.evaluation.evaluate`)
+evaluates the final policies on the held-out set (:func:`peecctl.core.experiments.evaluation.evaluate`)
 and returns a :class:`JobResult` (curve rows, checkpoints, episode records, wall seconds, or
 the error). It never touches a store (only its job's state folder, below), so it runs wherever Python and peecctl do: in a
 process of this machine (:class:`LocalExecutor`) or as a task on a Ray cluster
@@ -38,13 +38,14 @@ without (the driver prints why).
 
 Threads: each worker sets ``torch.set_num_threads(threads)``; a local executor gives each of
 its ``workers`` processes ``max(1, cores // workers)`` threads when no other peecctl job runs
-on the host, their share of the cores beside those jobs otherwise (:mod:`peecctl.core.threads`),
+on the host, their share of the cores beside those jobs otherwise (:mod:`peecctl.core.foundation.threads`),
 a Ray task ``cpus_per_job``. A config's explicit ``training.torch_threads`` (> 0) wins over both.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import importlib.util
 import multiprocessing
 import os
 import queue as queue_module
@@ -62,9 +63,19 @@ from typing import Any
 from urllib.parse import quote
 
 import pandas as pd
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from peecctl.core.config import PEECConfig, config_hash, from_dict, to_dict
-from peecctl.core.errors import UsageError
+from peecctl.core.analysis.metrics import compute_metrics
+from peecctl.core.experiments.evaluation import evaluate
+from peecctl.core.foundation.config import PEECConfig, config_hash, from_dict, to_dict
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.foundation.serialization import pack, unpack
+from peecctl.core.foundation.threads import torch_threads
+from peecctl.core.learning.training import CoTraining, MemorySink
+from peecctl.core.store.checkpoints import write_atomic
+from peecctl.core.store.models import RunStatus
 
 #: Seconds between heartbeats of the runs in flight (see ``store.lifecycle``).
 HEARTBEAT_S = 30.0
@@ -191,9 +202,6 @@ class JobState:
 
 def read_job_state(folder: str | os.PathLike | None, job: Job) -> JobState | None:
     """The resume state in ``folder`` if it is ``job``'s (same name and config), else None."""
-    import torch
-
-    from peecctl.core.serialization import unpack
 
     path = Path(folder) / RESUME_CHECKPOINT if folder else None
     if path is None or not path.is_file():
@@ -215,9 +223,6 @@ def _job_sink(job: Job, folder: Path | None):
     progress queue whenever training logs rows, if there is a queue, and with a ``folder``
     writes every policy checkpoint there and the resume state as the job's state (see the
     module docstring) instead of keeping it in memory."""
-    from peecctl.core.serialization import pack
-    from peecctl.core.store.checkpoints import write_atomic
-    from peecctl.core.training import MemorySink
 
     digest = config_hash(job.peec_config())
 
@@ -270,11 +275,6 @@ def run_job(job: Job, torch_threads: int = 1) -> JobResult:
     its final policies on the held-out set; never raises (an exception becomes
     ``JobResult.error``, with what was computed before it). In a local worker it also reports
     the episodes trained so far to the driver (see :class:`LocalExecutor`)."""
-    import torch
-
-    from peecctl.core.evaluation import evaluate
-    from peecctl.core.serialization import unpack
-    from peecctl.core.training import CoTraining
 
     tic = time.perf_counter()
     result = JobResult(name=job.name)
@@ -397,7 +397,7 @@ class LocalExecutor(Executor):
     """``workers`` processes of this machine (``ProcessPoolExecutor``, "spawn" start method).
 
     Each worker runs torch on ``threads`` threads, default its share of the cores beside the
-    other peecctl jobs of the host (:func:`peecctl.core.threads.torch_threads`: ``max(1, cores //
+    other peecctl jobs of the host (:func:`peecctl.core.foundation.threads.torch_threads`: ``max(1, cores //
     workers)`` when alone), so the workers together use the machine's cores without fighting
     over them; :attr:`notice` says when the share is smaller because other jobs run. The
     workers report the episodes each job has trained through a queue (:meth:`progress`), for
@@ -407,7 +407,6 @@ class LocalExecutor(Executor):
     name = "local"
 
     def __init__(self, workers: int | None = None, threads: int | None = None):
-        from peecctl.core.threads import torch_threads
 
         cores = os.cpu_count() or 1
         workers = cores if workers is None else int(workers)
@@ -480,6 +479,7 @@ class LocalExecutor(Executor):
 
 def _import_ray():
     try:
+        # lazy: ray is an optional extra (peecctl[ray])
         import ray
     except ImportError:
         raise UsageError("--executor ray needs Ray: pip install 'peecctl[ray]'") from None
@@ -552,7 +552,6 @@ def check_executor(kind: str, *, workers: int | None = None, address: str | None
     if kind == "ray":
         if workers is not None:
             raise UsageError("--workers sets local processes; with --executor ray the cluster's CPUs decide")
-        import importlib.util
 
         if importlib.util.find_spec("ray") is None:
             _import_ray()
@@ -600,7 +599,6 @@ def _checkpoint_step(name: str) -> int | None:
 
 def write_result(store, run_id: str, result: JobResult) -> str:
     """Write a job's result into its run and end it; returns the run's status."""
-    from peecctl.core.store.models import RunStatus
 
     store.log_metrics(run_id, result.rows)
     for name, obj in result.checkpoints.items():
@@ -626,7 +624,6 @@ def _summary(job: Job, run_id: str | None, status: str, result: JobResult | None
                    resumed_from=result.resumed_from)
         error = error or result.error
         if result.episodes is not None and len(result.episodes):
-            from peecctl.core.metrics import compute_metrics
 
             width = float(job.config["game"]["width"])
             metrics = compute_metrics(result.episodes, width)
@@ -685,14 +682,6 @@ class _Display:
         self.enabled = enabled
         if not enabled:
             return
-        from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-        )
 
         self.console = Console(stderr=True)
         self.progress = Progress(
@@ -736,7 +725,6 @@ def run_sweep(store, experiment: str, jobs: Sequence[Job], executor: Executor, *
     eval_set, the headline metrics, error (first line). Ctrl-C / SIGTERM: unfinished runs are
     ended KILLED, then KeyboardInterrupt is raised again.
     """
-    from peecctl.core.store.models import RunStatus
 
     jobs = list(jobs)
     todo, replaces, skipped = plan_sweep(store, experiment, jobs, resume)

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import pandas as pd
 
-from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
-from peecctl.core.config import PEECConfig
-from peecctl.core.metrics import compute_metrics
-from peecctl.core.rollout import ScriptedPlayer, play_episodes
-from peecctl.core.seeding import SIMULATION, episode_seeds
+from peecctl.core.analysis.metrics import compute_metrics
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.foundation.seeding import SIMULATION, episode_seeds
+from peecctl.core.simulation.rollout import ScriptedPlayer, play_episodes
+from peecctl.core.simulation.scripted import ScriptedEvader, ScriptedPursuer
 
 
 def simulate(config: PEECConfig, episodes: int, seed: int, query_every: int) -> pd.DataFrame:

@@ -26,19 +26,19 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from peecctl.core.errors import ConfigError
+from peecctl.core.foundation.errors import ConfigError
 
 Range = tuple[float, float]
 Names = tuple[str, ...]  # a list of names, each one of the field's choices or matching its pattern (TOML array or "a,b")
 
-#: The nonlinearities a PPO learner's networks may use (``ppo.activation``; peecctl/core/agents/networks.py).
+#: The nonlinearities a PPO learner's networks may use (``ppo.activation``; peecctl/core/learning/agents/networks.py).
 ACTIVATION_NAMES = ("relu", "tanh")
-#: The derived features a player's internal state may carry (SPEC section 3; peecctl/core/features.py).
+#: The derived features a player's internal state may carry (SPEC section 3; peecctl/core/simulation/features.py).
 DERIVED_FEATURE_NAMES = ("bearing", "distance", "shot_probability", "opponent_heading", "wall_ahead", "evader_reach")
-#: Each player's default derived features (the learning study, docs/learning.md); AgentConfig's own default is none.
+#: Each player's default derived features (the learning study, docs/recipe.md); AgentConfig's own default is none.
 PURSUER_FEATURES = ("bearing", "distance", "shot_probability", "wall_ahead")
 EVADER_FEATURES = ("bearing", "distance", "wall_ahead")
-#: The reference evaders a learner may train against (SPEC 4b; peecctl/core/agents/reference.py).
+#: The reference evaders a learner may train against (SPEC 4b; peecctl/core/simulation/reference.py).
 TRAINING_REFERENCE_EVADERS = ("flee", "random-steering")
 
 KNOT = 1852.0 / 3600.0  # m/s
@@ -129,7 +129,7 @@ class TD3Config:
         0.0,
         "weight of a behaviour-cloning term in the actor loss, which becomes -Q / mean|Q| + imitation * "
         "mean((a - a_ref)^2), a_ref the reference player's steering (td3.warmup's) on the replayed observations "
-        "(TD3+BC, Fujimoto & Gu 2021); 0: the paper's TD3, -Q (docs/learning.md)",
+        "(TD3+BC, Fujimoto & Gu 2021); 0: the paper's TD3, -Q (docs/recipe.md)",
         ge=0,
     )
     update_every: int = _field(
@@ -166,14 +166,14 @@ class PPOConfig:
         0.0,
         "early stop of one PPO update: the first minibatch whose approx_kl (of the policy before its step against the "
         "rollout's) exceeds 1.5 x target_kl is not applied and the update ends there, as SB3's target_kl; the number "
-        "of optimiser steps taken is the update's 'steps' row (0: off, every epoch and minibatch; docs/learning.md)",
+        "of optimiser steps taken is the update's 'steps' row (0: off, every epoch and minibatch; docs/recipe.md)",
         ge=0,
     )
     activation: str = _field(
         "relu",
         "nonlinearity between the two linear layers after the memory in the PPO policy and value networks (SHADOW's "
         "query policy, MultiHead PPO): relu (the other learners' too) or tanh (SB3's and CleanRL's PPO default; a "
-        "ReLU layer whose every unit died leaves a constant P(q = 1), docs/learning.md)",
+        "ReLU layer whose every unit died leaves a constant P(q = 1), docs/recipe.md)",
         choices=ACTIVATION_NAMES,
     )
     initial_query_probability: float = _field(
@@ -188,7 +188,7 @@ class PPOConfig:
         "weight of a distillation term in the PPO loss, imitation * BCE(P(q = 1), q_ref), q_ref the reference query "
         "rule [t - t0 >= ppo.imitation_period] (ask once the last observation is that many steps old, as the "
         "scripted pursuer does) on the rollout's observations (kickstarting, Schmitt et al. 2018); 0: the paper's "
-        "PPO (docs/learning.md)",
+        "PPO (docs/recipe.md)",
         ge=0,
     )
     imitation_period: int = _field(
@@ -284,7 +284,7 @@ class AgentConfig:
     features: Names = _field(
         (),
         "derived features appended to this player's internal state, functions of its other fields only "
-        "(SPEC section 3; docs/learning.md): bearing (cos, sin of the estimate in the player's frame), distance "
+        "(SPEC section 3; docs/recipe.md): bearing (cos, sin of the estimate in the player's frame), distance "
         "(to the estimate / W), shot_probability (2^(-d/r_sh) at that distance), opponent_heading (cos, sin of the "
         "last observed opponent heading relative to the player's), wall_ahead (distance to the map edge along the "
         "heading / W); [] for none",
@@ -302,14 +302,14 @@ class AgentConfig:
         0.0,
         "weight k of the potential-based shaping gamma*Phi(s') - Phi(s), Phi = -k d/W for the pursuer, +k d/W "
         "for the evader, added to the reward this player's learners see (never to payoffs or metrics; "
-        "0: SPEC's rewards only; peecctl/core/shaping.py)",
+        "0: SPEC's rewards only; peecctl/core/learning/shaping.py)",
         ge=0,
     )
     information_shaping: float = _field(
         0.0,
         "weight c of the potential-based shaping gamma*Phi(s') - Phi(s), Phi = -c e/W with e the distance between the "
         "opponent position this player's internal state holds and the true one, added to the reward its learners see "
-        "(a survived query pays at once; never in payoffs or metrics; 0: off; peecctl/core/shaping.py)",
+        "(a survived query pays at once; never in payoffs or metrics; 0: off; peecctl/core/learning/shaping.py)",
         ge=0,
     )
     shot_penalty: float = _field(
@@ -317,7 +317,7 @@ class AgentConfig:
         "extra cost the pursuer's learners see when it is shot, on top of SPEC's -100 (the evader is never shot and "
         "ignores it). SPEC's -100 is less than a timeout costs (-0.5 a step, up to 1,000 steps, plus steering), so a "
         "payoff-maximising pursuer that cannot capture prefers being shot; never in payoffs or metrics; 0: SPEC's "
-        "reward (docs/learning.md)",
+        "reward (docs/recipe.md)",
         ge=0,
     )
     amp: str = _field(
@@ -349,7 +349,7 @@ class AgentsConfig:
 @dataclass
 class OpponentsConfig:
     """Whom each learner meets during co-training (SPEC section 4 leaves it open; the paper: always
-    the co-trained opponent). Lanes are assigned at each episode start; docs/learning.md."""
+    the co-trained opponent). Lanes are assigned at each episode start; docs/recipe.md."""
 
     reference_episodes: int = _field(
         0,
@@ -359,7 +359,7 @@ class OpponentsConfig:
     reference_fraction: float = _field(
         1.0, "after those episodes, the share of lanes in which a learner meets a reference player (half for "
              "each learner); the rest co-train (1: the learners never meet each other while training, the measured "
-             "default; 0: co-trained, the paper; docs/learning.md)", ge=0, le=1)
+             "default; 0: co-trained, the paper; docs/recipe.md)", ge=0, le=1)
     reference_pursuer: Names = _field(
         ("scripted-k40",),
         "the reference pursuers the learned evader meets; several (scripted-k0,scripted-k40) take its reference "
@@ -657,7 +657,119 @@ def describe(config) -> list[tuple[str, Any, str]]:
     return rows
 
 
+# ---------------------------------------------------------------------------------------------
+# Stored configs across upgrades
+
+
+#: The layout of the config a run stores (``runs.config_schema``). Adding a field: bump this,
+#: and give the field, under the new number in ``ADDED_FIELDS``, the value that reproduces what
+#: peecctl did before the field existed (``tests/test_config_schema.py`` fails until you do).
+CONFIG_SCHEMA = 1
+
+
+@dataclass(frozen=True)
+class SameAs:
+    """An added field whose earlier behaviour is another field's value (``ppo.lr`` was ``lr``)."""
+
+    key: str
+
+
+def _both_players(values: dict[str, Any]) -> dict[str, Any]:
+    return {f"agents.{player}.{key}": value for key, value in values.items() for player in ("pursuer", "evader")}
+
+
+#: Fields added since runs first stored configs, by the schema that added them, each with the
+#: value that reproduces what peecctl did before it existed: a stored config that lacks a field
+#: gets this value, never today's default (which may be another recipe). Schema 1 lists the
+#: fields added from 2026-12-12 to 2026-12-20, before configs carried a schema (found in the git
+#: history of this file); fields that came with the code reading them have no earlier behaviour
+#: and take their default. Keep every entry: an old store may lack any of them.
+ADDED_FIELDS: dict[int, dict[str, Any]] = {
+    1: {
+        "method.name": "shadow",
+        "evaluation.amp": "off",
+        "evaluation.query": "greedy",
+        "training.parallel_updates": False,
+        "training.curriculum_episodes": 0,
+        "training.curriculum_speed_ratio": 1.0,
+        "training.opponents.reference_episodes": 0,
+        "training.opponents.reference_fraction": 0.0,
+        "training.opponents.past_fraction": 0.0,
+        "training.opponents.reference_pursuer": ["scripted-k40"],
+        "training.opponents.reference_evader": ["random-steering"],
+        "training.opponents.past_pool": 4,
+        **_both_players({
+            "features": [], "distance_shaping": 0.0, "information_shaping": 0.0, "shot_penalty": 0.0,
+            "td3.preactivation_penalty": 0.0, "td3.warmup": "uniform", "td3.warmup_noise": 0.2,
+            "td3.imitation": 0.0, "ppo.initial_query_probability": 0.0, "ppo.imitation": 0.0,
+            "ppo.imitation_period": 100, "ppo.activation": "relu", "ppo.imitation_balance": False,
+            "ppo.target_kl": 0.0,
+        }),
+        "agents.pursuer.ppo.lr": SameAs("agents.pursuer.lr"),
+        "agents.evader.ppo.lr": SameAs("agents.evader.lr"),
+    },
+}
+
+
+def _get(tree: dict, dotted: str) -> Any:
+    node: Any = tree
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
+
+
+def _set(tree: dict, dotted: str, value: Any) -> None:
+    *parents, last = dotted.split(".")
+    for part in parents:
+        tree = tree.setdefault(part, {})
+    tree[last] = value
+
+
+_MISSING = object()
+
+
+def from_stored(data: dict, schema: int | None) -> PEECConfig:
+    """A stored run's config as the run had it: the fields it lacks (added after it was stored)
+    take the value that reproduces the behaviour before them (``ADDED_FIELDS``), not today's
+    defaults. ``schema``: the run's ``config_schema`` (None: stored before configs had one)."""
+    if schema is not None and schema > CONFIG_SCHEMA:
+        raise ConfigError(f"the run's config has schema {schema}, newer than this peecctl's {CONFIG_SCHEMA}: "
+                          "upgrade peecctl to read it")
+    filled = json.loads(json.dumps(data))
+    for added in ADDED_FIELDS.values():
+        for key, value in added.items():
+            if _get(filled, key) is _MISSING:
+                if isinstance(value, SameAs):
+                    value = _get(filled, value.key)
+                    if value is _MISSING:
+                        continue  # that field is missing too: both take their default
+                _set(filled, key, value)
+    return from_dict(filled)
+
+
 def config_hash(config) -> str:
-    """A stable sha256 of the resolved config, for grouping identical runs."""
-    text = json.dumps(to_dict(config), sort_keys=True, separators=(",", ":"))
+    """A stable sha256 of the resolved config, for grouping identical runs (:func:`tree_hash`)."""
+    return tree_hash(to_dict(config))
+
+
+def tree_hash(tree: dict) -> str:
+    """The sha256 of a config as nested dicts (``to_dict``'s form). A field added after schema 1
+    that holds its earlier behaviour's value is left out, so adding a field changes the hash of
+    no run that does not use it."""
+    tree = json.loads(json.dumps(tree))
+    for schema, added in ADDED_FIELDS.items():
+        for key, value in added.items():
+            if schema > 1 and not isinstance(value, SameAs) and _get(tree, key) == _plain(value):
+                *parents, last = key.split(".")
+                node = tree
+                for part in parents:
+                    node = node[part]
+                del node[last]
+    text = json.dumps(tree, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _plain(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value

@@ -91,6 +91,7 @@ def player_pool(device) -> Executor | None:
     thread, and a new thread runs its first ops on all cores until torch's first parallel loop
     in it sets the count. The pool starts a thread when a task finds none idle, at a moment that
     depends on timing, so without this a run's numbers changed with when its threads began."""
+    # lazy: `import peecctl` (the game and its Gymnasium views) starts without torch
     import torch
 
     if torch.device(device).type != "cpu" or torch.get_num_threads() < 2:
@@ -105,6 +106,7 @@ def player_pool(device) -> Executor | None:
 def player_threads(device) -> Iterator[Executor | None]:
     """:func:`player_pool` for the block (a benchmark's or a test's); torch's thread count is put
     back and the pool shut down afterwards."""
+    # lazy: `import peecctl` (the game and its Gymnasium views) starts without torch
     import torch
 
     threads = torch.get_num_threads()
@@ -124,6 +126,7 @@ def side_by_side(pool: Executor | None, first: Callable[[], A], second: Callable
     numbers are those of one after the other; if ``first`` raises, ``second`` finishes first."""
     if pool is None:
         return first(), second()
+    # lazy: `import peecctl` (the game and its Gymnasium views) starts without torch
     import torch
 
     grad, amp, dtype = torch.is_grad_enabled(), torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu")

@@ -2,26 +2,30 @@
 
 The evader is always a SHADOW evader co-trained with the pursuer. No, random and periodic
 communication are SHADOW pursuers whose PPO query module is replaced by a fixed rule
-(:mod:`peecctl.core.agents.rules`); MultiHead PPO, P-DQN and HyAR are learners of their own
-(:mod:`peecctl.core.agents.mhppo`, ``pdqn``, ``hyar``), each a
-:class:`peecctl.core.agents.player.LearningPlayer`.
+(:mod:`peecctl.core.simulation.rules`); MultiHead PPO, P-DQN and HyAR are learners of their own
+(:mod:`peecctl.core.learning.agents.mhppo`, ``pdqn``, ``hyar``), each a
+:class:`peecctl.core.learning.agents.player.LearningPlayer`.
 """
 
 from __future__ import annotations
 
 from importlib import import_module
 
-from peecctl.core.agents.networks import learner_seeds
-from peecctl.core.agents.player import LearningPlayer
-from peecctl.core.agents.rules import NoCommunication, PeriodicCommunication, RandomCommunication
-from peecctl.core.agents.shadow import ShadowPlayer
-from peecctl.core.config import METHOD_NAMES, PEECConfig
+from peecctl.core.foundation.config import METHOD_NAMES, PEECConfig
+from peecctl.core.learning.agents.networks import learner_seeds
+from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.agents.shadow import ShadowPlayer
+from peecctl.core.simulation.rules import (
+    NoCommunication,
+    PeriodicCommunication,
+    RandomCommunication,
+)
 
 #: The learned baselines' player classes, imported when used.
 LEARNED_BASELINES = {
-    "mhppo": "peecctl.core.agents.mhppo:MultiHeadPPOPlayer",
-    "pdqn": "peecctl.core.agents.pdqn:PDQNPlayer",
-    "hyar": "peecctl.core.agents.hyar:HyARPlayer",
+    "mhppo": "peecctl.core.learning.agents.mhppo:MultiHeadPPOPlayer",
+    "pdqn": "peecctl.core.learning.agents.pdqn:PDQNPlayer",
+    "hyar": "peecctl.core.learning.agents.hyar:HyARPlayer",
 }
 
 #: The k of the paper's periodic baselines (Table 1).

@@ -1,4 +1,4 @@
-"""Whom each learner meets during co-training, lane by lane (``training.opponents``, docs/learning.md).
+"""Whom each learner meets during co-training, lane by lane (``training.opponents``, docs/recipe.md).
 
 The paper co-trains from the start: in every lane the learned pursuer plays the learned
 evader. ``training.opponents`` lets some lanes pair a learner with another opponent instead,
@@ -36,9 +36,10 @@ import copy
 
 import numpy as np
 
-from peecctl.core.agents.reference import reference_player
-from peecctl.core.config import PEECConfig
-from peecctl.core.mediator import OpponentEstimate
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.learning.methods import build_players
+from peecctl.core.simulation.mediator import OpponentEstimate
+from peecctl.core.simulation.reference import reference_player
 
 CO_TRAINED, VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER, VS_PAST_EVADER, VS_PAST_PURSUER = range(5)
 MODE_NAMES = ("co-trained", "vs-reference-evader", "vs-reference-pursuer", "vs-past-evader", "vs-past-pursuer")
@@ -144,7 +145,6 @@ class Opponents:
     """The lane modes, the reference players and the pool of past checkpoints of one training run."""
 
     def __init__(self, config: PEECConfig, learners: dict, lanes: int, seed: int, device="cpu"):
-        from peecctl.core.methods import build_players
 
         o = config.training.opponents
         self.config, self.lanes = config, lanes

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from peecctl.core.simulation.fields import FIELD
+
 SIGN = {"pursuer": -1.0, "evader": 1.0}
 
 
@@ -44,7 +46,6 @@ def information_shaping(weight: float, gamma: float, error_before: np.ndarray, e
 
 def estimate_error(obs: np.ndarray, opponent_xy: np.ndarray, width: float, height: float) -> np.ndarray:
     """Metres between the opponent position internal states ``obs`` hold and the true ``opponent_xy`` (B, 2)."""
-    from peecctl.core.fields import FIELD
 
     dx = obs[:, FIELD["estimate_x"]].astype(np.float64) * width - opponent_xy[:, 0]
     dy = obs[:, FIELD["estimate_y"]].astype(np.float64) * height - opponent_xy[:, 1]

@@ -14,8 +14,8 @@ The loop, one step of all B lanes at a time (:meth:`CoTraining.step`):
    warm-up, a PPO update whenever its rollout is full, an opponent-model update whenever its
    sequence buffer is full.
 
-Whom the learners meet is ``training.opponents`` (:mod:`peecctl.core.opponents`): by default
-a reference player in every lane (half the lanes for each learner; docs/learning.md), with
+Whom the learners meet is ``training.opponents`` (:mod:`peecctl.core.learning.opponents`): by default
+a reference player in every lane (half the lanes for each learner; docs/recipe.md), with
 ``reference_fraction = 0`` each other everywhere (the paper); lanes may also pair a learner
 with a past checkpoint of its opponent. A learner learns only from the lanes it plays in.
 ``training.curriculum_episodes`` widens rho's range over the first episodes.
@@ -42,19 +42,20 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from peecctl.core.agents.networks import autocast, precision
-from peecctl.core.agents.player import LearningPlayer
-from peecctl.core.config import PEECConfig
-from peecctl.core.errors import PeecError
-from peecctl.core.game import CAPTURE, SHOT, TIMEOUT, PEECGame
-from peecctl.core.mediator import Mediator
-from peecctl.core.methods import build_players
-from peecctl.core.metrics import compute_metrics
-from peecctl.core.opponents import Opponents, uses_others
-from peecctl.core.rollout import play_episodes, step_players
-from peecctl.core.seeding import TRAINING, VALIDATION, episode_seeds
-from peecctl.core.shaping import distance_shaping, estimate_error, information_shaping
-from peecctl.core.threads import player_pool
+from peecctl.core.analysis.metrics import compute_metrics
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.foundation.errors import PeecError
+from peecctl.core.foundation.seeding import TRAINING, VALIDATION, episode_seeds
+from peecctl.core.foundation.serialization import pack
+from peecctl.core.foundation.threads import player_pool
+from peecctl.core.learning.agents.networks import autocast, precision
+from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.methods import build_players
+from peecctl.core.learning.opponents import Opponents, uses_others
+from peecctl.core.learning.shaping import distance_shaping, estimate_error, information_shaping
+from peecctl.core.simulation.game import CAPTURE, SHOT, TIMEOUT, PEECGame
+from peecctl.core.simulation.mediator import Mediator
+from peecctl.core.simulation.rollout import play_episodes, step_players
 
 STATE_VERSION = 1
 
@@ -202,7 +203,7 @@ class CoTraining:
     def _learner_reward(self, role: str, reward: np.ndarray, d_before: np.ndarray | None, info,
                         errors: tuple | None) -> np.ndarray:
         """SPEC's reward of ``role``, plus its distance and information shaping when configured
-        (peecctl/core/shaping.py) and the pursuer's extra ``shot_penalty``; ``errors`` = (before,
+        (peecctl/core/learning/shaping.py) and the pursuer's extra ``shot_penalty``; ``errors`` = (before,
         after) of its estimate, in metres."""
         agent, width = getattr(self.config.agents, role), self.config.game.width
         if agent.distance_shaping > 0:
@@ -364,7 +365,6 @@ class CoTraining:
 
     def save(self, sink: Sink) -> None:
         """The policies at this validation, and the whole state for resuming (latest only)."""
-        from peecctl.core.serialization import pack
 
         sink.save_checkpoint(pack(self.policy_state_dict()), step=self.episodes_done)
         sink.save_checkpoint(pack(self.state_dict()), name="resume.pt")

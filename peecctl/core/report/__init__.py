@@ -9,13 +9,13 @@ The flow is three plain calls (``peecctl report`` is a thin skin over them)::
     data = report_json(report, files)                 # the same numbers, JSON-ready
 
 * :func:`build_report` reads each run's held-out episodes (one evaluation set per run),
-  computes the metrics with :func:`peecctl.core.metrics.compute_metrics`, compares every
-  model with the reference by :func:`peecctl.core.stats.compare_models` (two-sided
+  computes the metrics with :func:`peecctl.core.analysis.metrics.compute_metrics`, compares every
+  model with the reference by :func:`peecctl.core.analysis.stats.compare_models` (two-sided
   Mann-Whitney U, Benjamini-Hochberg over the whole table), writes one sentence per claim
   and collects the validation curves. No metric or test is computed here.
 * :func:`write_report` renders the markdown and the figures beside it.
 * An ablation experiment (runs that differ only in one ablation's switches, see
-  :mod:`peecctl.core.ablation`) gets its own section: BIAC per configuration as a bar chart,
+  :mod:`peecctl.core.experiments.ablation`) gets its own section: BIAC per configuration as a bar chart,
   the outcome and communication tables and tests between every pair of configurations
   (:func:`ablation_summary`).
 * Training dynamics (:func:`training_dynamics`): every run's validation curves with the
@@ -34,14 +34,17 @@ One module per part:
 
 ==============  ==========================================================================
 ``data``        :class:`Model` (a row), :class:`Sentence` (a claim), :class:`Report`
-``selection``   choosing runs and evaluation sets; labels; the reference model
+``selection``   choosing each run's evaluation set; the reference model (runs and labels:
+                :mod:`peecctl.core.experiments.runs`)
 ``table1``      Table 1, the significance table, the summary sentences
 ``dynamics``    learning phases (change points) and cumulative training rewards
 ``seeds``       across seeds: IQM and stratified bootstrap interval per configuration
 ``panel``       against reference players: each run's stored ``peecctl panel`` cells and verdicts
 ``ablation``    the ablation view: configurations pooled, their tables and pairwise tests
-``figures``     every figure (Agg canvas), :class:`Trajectory`
-``cells``       markdown rows and number formats the sections share
+``figures``     every figure of the report (Agg canvas)
+``cells``       markdown rows, number formats and JSON values the parts share
+``output``      where a page and its figures go, writing them (every ``--out``)
+``*_page``      the pages of ``peecctl panel``, ``crossplay`` and ``sensitivity`` (``--out``, ``--json``)
 ``build``       :func:`build_report`: the store -> a :class:`Report`
 ``markdown``    the sections in order (``SECTIONS``), :func:`render_markdown`, :func:`write_report`
 ``json``        :func:`report_json`: Table 1's numbers, then one key per part (``JSON_PARTS``)
@@ -55,8 +58,15 @@ added to ``markdown.SECTIONS`` and a ``(key, report -> data or None)`` entry in
 ``docs/report.md`` shows a report and records the choices made here.
 """
 
-# The private _row, _colors, _save and _flat_params are re-exported for sensitivity and cross-play,
-# which build their tables and figures the report's way.
+from peecctl.core.experiments.runs import (
+    MAX_LABEL_PARAMS,
+    ablation_labels,
+    check_selection,
+    model_labels,
+    parse_run_list,
+    run_labels,
+    select_runs,
+)
 from peecctl.core.report.ablation import (
     ABLATION_COMMUNICATION,
     ABLATION_OUTCOMES,
@@ -66,7 +76,6 @@ from peecctl.core.report.ablation import (
     ablation_summary,
 )
 from peecctl.core.report.build import build_report
-from peecctl.core.report.cells import _row as _row
 from peecctl.core.report.data import Model, Report, Sentence
 from peecctl.core.report.dynamics import (
     CURVE_METRICS,
@@ -91,7 +100,6 @@ from peecctl.core.report.dynamics import (
 from peecctl.core.report.figures import (
     ABLATION_FIGURE,
     CURVES_FIGURE,
-    FIGURE_DPI,
     FIGURE_FILES,
     MAX_TRAJECTORIES,
     REWARDS_FIGURE,
@@ -104,16 +112,9 @@ from peecctl.core.report.figures import (
     plot_trajectories,
     plot_validation_curves,
 )
-from peecctl.core.report.figures import _colors as _colors
-from peecctl.core.report.figures import _save as _save
 from peecctl.core.report.json import JSON_PARTS, report_json
-from peecctl.core.report.markdown import (
-    SECTIONS,
-    check_output,
-    figures_dir,
-    render_markdown,
-    write_report,
-)
+from peecctl.core.report.markdown import SECTIONS, render_markdown, write_report
+from peecctl.core.report.output import FIGURE_DPI, check_output, figures_dir
 from peecctl.core.report.seeds import (
     SEED_CONFIDENCE,
     SEED_METRICS,
@@ -127,19 +128,11 @@ from peecctl.core.report.seeds import (
 )
 from peecctl.core.report.selection import (
     DEFAULT_REFERENCE_METHOD,
-    MAX_LABEL_PARAMS,
-    ablation_labels,
-    check_selection,
     choose_eval_set,
     eval_set_summary,
     is_plain_eval_set,
-    model_labels,
-    parse_run_list,
     resolve_reference,
-    run_labels,
-    select_runs,
 )
-from peecctl.core.report.selection import _flat_params as _flat_params
 from peecctl.core.report.table1 import (
     significance_cell,
     significance_lines,

@@ -8,11 +8,11 @@ from typing import Any
 
 import pandas as pd
 
-from peecctl.core.ablation import ABLATION_REFERENCE, DetectedAblation
-from peecctl.core.metrics import UNDEFINED, MetricValue, compute_metrics, format_metric
-from peecctl.core.report.cells import _row
+from peecctl.core.analysis.metrics import UNDEFINED, MetricValue, compute_metrics, format_metric
+from peecctl.core.analysis.stats import ALPHA, N_BOOT, compare_models, fdr_bh, format_p
+from peecctl.core.experiments.ablation import ABLATION_REFERENCE, DetectedAblation
+from peecctl.core.report.cells import table_row
 from peecctl.core.report.data import Model, Report
-from peecctl.core.stats import ALPHA, N_BOOT, compare_models, fdr_bh, format_p
 
 #: The ablation tables (the paper's appendix figures): outcomes, then communication.
 ABLATION_OUTCOMES = ("P_win", "P_shot", "P_timeout")
@@ -21,7 +21,7 @@ ABLATION_COMMUNICATION = ("C_ratio", "C_gap")
 
 @dataclass
 class AblationSummary:
-    """An ablation experiment per configuration (see :mod:`peecctl.core.ablation`).
+    """An ablation experiment per configuration (see :mod:`peecctl.core.experiments.ablation`).
 
     Attributes:
         name: the ablation (``opponent-model``, ``lstm``); component: what it switches.
@@ -102,25 +102,25 @@ def ablation_lines(report: Report, figure: str | None) -> list[str]:
                 "BIAC (mean pursuer payoff / mean number of queries) per configuration, with its 95% interval "
                 "(delta method)" + ("; dots: the runs (seeds) one by one." if max(seeds.values()) > 1 else "."), ""]
     header = ["Configuration", "Runs", "Episodes"]
-    out += ["### Outcomes", "", _row([*header, *ABLATION_OUTCOMES]), "|" + "---|" * (len(header) + 3)]
+    out += ["### Outcomes", "", table_row([*header, *ABLATION_OUTCOMES]), "|" + "---|" * (len(header) + 3)]
     for c in ab.configurations:
         mv = ab.metrics[c]
-        out.append(_row([c, str(seeds[c]), str(mv["P_win"].n), *(format_metric(mv[n]) for n in ABLATION_OUTCOMES)]))
-    out += ["", "### Communication", "", _row([*header, *ABLATION_COMMUNICATION, "BIAC"]),
+        out.append(table_row([c, str(seeds[c]), str(mv["P_win"].n), *(format_metric(mv[n]) for n in ABLATION_OUTCOMES)]))
+    out += ["", "### Communication", "", table_row([*header, *ABLATION_COMMUNICATION, "BIAC"]),
             "|" + "---|" * (len(header) + 3)]
     for c in ab.configurations:
         mv = ab.metrics[c]
-        out.append(_row([c, str(seeds[c]), str(mv["P_win"].n),
+        out.append(table_row([c, str(seeds[c]), str(mv["P_win"].n),
                          *(format_metric(mv[n]) for n in (*ABLATION_COMMUNICATION, "BIAC"))]))
     out += ["", "Mean ± 95% CI half-width over the pooled episodes; — : undefined.", "",
             "### Tests between configurations", "",
-            _row(["Comparison (a vs b)", *ABLATION_OUTCOMES, *ABLATION_COMMUNICATION]),
+            table_row(["Comparison (a vs b)", *ABLATION_OUTCOMES, *ABLATION_COMMUNICATION]),
             "|" + "---|" * (1 + len(ABLATION_OUTCOMES) + len(ABLATION_COMMUNICATION))]
     table = ab.tests.set_index(["reference", "model", "metric"])
     for i, a in enumerate(ab.configurations):
         for b in ab.configurations[i + 1:]:
             cells = [_ablation_cell(table.loc[(a, b, n)]) for n in (*ABLATION_OUTCOMES, *ABLATION_COMMUNICATION)]
-            out.append(_row([f"{a} vs {b}", *cells]))
+            out.append(table_row([f"{a} vs {b}", *cells]))
     n_tests = int(ab.tests["tested"].sum())
     out += ["", (
         "FDR-corrected p-value (Benjamini-Hochberg over all "

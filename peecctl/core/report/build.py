@@ -5,25 +5,18 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import replace
 
-from peecctl.core.ablation import detect_ablation
-from peecctl.core.errors import UsageError
-from peecctl.core.metrics import compute_metrics
+from peecctl.core.analysis.metrics import compute_metrics
+from peecctl.core.analysis.stats import ALPHA, N_BOOT, compare_models
+from peecctl.core.experiments.ablation import detect_ablation
+from peecctl.core.experiments.runs import ablation_labels, flat_params, game_size, model_labels
+from peecctl.core.foundation.errors import UsageError
 from peecctl.core.report.ablation import ablation_summary
 from peecctl.core.report.data import Model, Report
-from peecctl.core.report.dynamics import _validation_curves, training_dynamics
+from peecctl.core.report.dynamics import training_dynamics, validation_curves
 from peecctl.core.report.panel import reference_panels
 from peecctl.core.report.seeds import configurations, seed_summary
-from peecctl.core.report.selection import (
-    _flat_params,
-    _game_size,
-    ablation_labels,
-    choose_eval_set,
-    eval_set_summary,
-    model_labels,
-    resolve_reference,
-)
+from peecctl.core.report.selection import choose_eval_set, eval_set_summary, resolve_reference
 from peecctl.core.report.table1 import summary_sentences
-from peecctl.core.stats import ALPHA, N_BOOT, compare_models
 from peecctl.core.store.engine import display_url
 
 
@@ -97,7 +90,7 @@ def build_report(
                 if shared else "; they share no evaluation set, so the comparisons are across different episodes")
         notes.append("The models were evaluated on different evaluation sets (see Models)" + hint + ".")
 
-    params = _flat_params(store, run_ids)
+    params = flat_params(store, run_ids)
     labels = model_labels(records, params)
     detected = detect_ablation(records, params)
     if detected is not None:
@@ -110,7 +103,7 @@ def build_report(
     for record, label in zip(records, labels, strict=True):
         frame = sets[record["id"]]
         n = int(frame.loc[frame["eval_set"] == chosen[record["id"]], "episodes"].iloc[0])
-        width, height = _game_size(record.get("config") or {})
+        width, height = game_size(record.get("config") or {})
         models.append(Model(
             run_id=record["id"], label=label, method=str(record["method"]), name=str(record["name"]),
             experiment=str(record.get("experiment") or ""), status=str(record.get("status") or ""),
@@ -130,7 +123,7 @@ def build_report(
         if m.status and m.status != "FINISHED":
             notes.append(f"Run {m.run_id} ({m.label}) is {m.status}; its episodes are reported as stored.")
 
-    curves = _validation_curves(store, models)
+    curves = validation_curves(store, models)
     without = [m.label for m in models if m.label not in set(curves["model"])]
     if without:
         notes.append("No validation curve is stored for " + ", ".join(without) + ".")

@@ -7,8 +7,8 @@ from typing import TYPE_CHECKING
 
 import pandas as pd
 
-from peecctl.core.metrics import MetricValue
-from peecctl.core.stats import ALPHA
+from peecctl.core.analysis.metrics import MetricValue
+from peecctl.core.analysis.stats import ALPHA
 
 if TYPE_CHECKING:
     from peecctl.core.report.ablation import AblationSummary

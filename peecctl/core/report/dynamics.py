@@ -10,9 +10,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from peecctl.core.errors import UsageError
-from peecctl.core.metrics import UNDEFINED
-from peecctl.core.report.cells import _amount, _episode, _num, _row
+from peecctl.core.analysis.metrics import UNDEFINED
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.report.cells import amount, episode_number, number, table_row
 from peecctl.core.report.data import Model, Report
 
 #: Validation curve keys (``validation/<metric>`` metric rows) drawn in the curves figure, in order.
@@ -88,7 +88,7 @@ class Dynamics:
     reward_preferred: bool = False
 
 
-def _validation_curves(store, models: Sequence[Model]) -> pd.DataFrame:
+def validation_curves(store, models: Sequence[Model]) -> pd.DataFrame:
     columns = ["model", "run_id", "metric", "episode", "value"]
     keys = [VALIDATION_PREFIX + name for name in CURVE_METRICS]
     frame = store.metrics([m.run_id for m in models], key=keys)
@@ -334,11 +334,11 @@ def dynamics_lines(report: Report, figures: Mapping[str, str], skipped: Mapping[
         out += ["_Skipped: " + skipped.get("validation_curves", "no validation curves are stored for these runs.") + "_"]
     if dyn is not None and dyn.phases:
         first = next(iter(dyn.phases.values()))
-        out += ["", "### Change points", "", _row(["Model", "Validations", "Segmented on", "Change points (episode)"]),
+        out += ["", "### Change points", "", table_row(["Model", "Validations", "Segmented on", "Change points (episode)"]),
                 "|---|---|---|---|"]
         for label, cp in dyn.phases.items():
-            points = ", ".join(_episode(e) for e in cp.change_episodes) or "none"
-            out.append(_row([label, str(len(cp.episodes)), ", ".join(cp.metrics) or UNDEFINED, points]))
+            points = ", ".join(episode_number(e) for e in cp.change_episodes) or "none"
+            out.append(table_row([label, str(len(cp.episodes)), ", ".join(cp.metrics) or UNDEFINED, points]))
         out += ["", (
             "Learning phases found from each run's validation curves by binary segmentation of their means "
             "(P_win, P_shot, P_timeout, C_ratio and C_gap at once, each with its own noise variance; a curve "
@@ -347,25 +347,25 @@ def dynamics_lines(report: Report, figures: Mapping[str, str], skipped: Mapping[
             f"{first.min_size} validations long. A change point is the episode of the first validation of the new phase."
         )]
         out += ["", "### Learning phases", "",
-                _row(["Model", "Phase", "Episodes", "Validations", *CURVE_METRICS]), "|" + "---|" * (4 + len(CURVE_METRICS))]
+                table_row(["Model", "Phase", "Episodes", "Validations", *CURVE_METRICS]), "|" + "---|" * (4 + len(CURVE_METRICS))]
         for row in dyn.phase_table.to_dict("records"):
-            span = f"{_episode(row['first_episode'])}–{_episode(row['last_episode'])}"
-            out.append(_row([row["model"], str(row["phase"]), span, str(row["validations"]),
-                             *(_num(row[c], 3) for c in CURVE_METRICS)]))
+            span = f"{episode_number(row['first_episode'])}–{episode_number(row['last_episode'])}"
+            out.append(table_row([row["model"], str(row["phase"]), span, str(row["validations"]),
+                             *(number(row[c], 3) for c in CURVE_METRICS)]))
         out += ["", "Mean of each validation metric over the phase's validations; — : not stored or undefined."]
     out += ["", "### Cumulative rewards", ""]
     if figures.get("cumulative_rewards"):
         out += [f"![Cumulative rewards of pursuer and evader over training]({figures['cumulative_rewards']})", "",
-                _row(["Model", "Training episodes", "Pursuer, cumulative", "Evader, cumulative",
+                table_row(["Model", "Training episodes", "Pursuer, cumulative", "Evader, cumulative",
                       "Pursuer, per episode", "Evader, per episode"]), "|---|---|---|---|---|---|"]
         for label in dyn.reward_models:
             part = dyn.rewards[dyn.rewards["model"] == label]
             total = float(part["window"].sum())
             last = part.iloc[-1]
-            out.append(_row([label, _episode(total), _amount(last["cumulative_pursuer"]),
-                             _amount(last["cumulative_evader"]),
-                             _amount(last["cumulative_pursuer"] / total if total else math.nan),
-                             _amount(last["cumulative_evader"] / total if total else math.nan)]))
+            out.append(table_row([label, episode_number(total), amount(last["cumulative_pursuer"]),
+                             amount(last["cumulative_evader"]),
+                             amount(last["cumulative_pursuer"] / total if total else math.nan),
+                             amount(last["cumulative_evader"] / total if total else math.nan)]))
         out += ["", (
             "Cumulative payoff of (a) the pursuer and (b) the evader: the sum of the payoffs of every training "
             "episode finished by each validation (the stored `train/pursuer_payoff` and `train/evader_payoff` "

@@ -5,24 +5,23 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from peecctl.core.ablation import CONFIGURATIONS
-from peecctl.core.errors import UsageError
-from peecctl.core.metrics import OUTCOMES
+from peecctl.core.analysis.metrics import OUTCOMES
+from peecctl.core.analysis.trajectory import Trajectory
+from peecctl.core.experiments.ablation import CONFIGURATIONS
+from peecctl.core.foundation.errors import UsageError
 from peecctl.core.report.ablation import AblationSummary
 from peecctl.core.report.dynamics import CURVE_METRICS, MAX_CURVE_ROWS, ChangePoints
+from peecctl.core.report.output import line_colors, save_figure
 
 #: Example trajectories drawn for the reference model (one per outcome first, then the next ones).
 MAX_TRAJECTORIES = 4
-FIGURE_DPI = 120
 CURVES_FIGURE = "validation_curves.png"
 TRAJECTORIES_FIGURE = "trajectories.png"
 ABLATION_FIGURE = "ablation_biac.png"
@@ -32,76 +31,9 @@ FIGURE_FILES = {"validation_curves": CURVES_FIGURE, "trajectories": TRAJECTORIES
                 "ablation_biac": ABLATION_FIGURE, "cumulative_rewards": REWARDS_FIGURE}
 
 
-@dataclass(frozen=True)
-class Trajectory:
-    """One played episode, step by step, for the trajectory figure.
-
-    The store keeps no per-step positions; whoever can replay an episode (from its seed, with
-    the run's policies) builds these.
-
-    Attributes:
-        pursuer_xy: (T, 2) pursuer positions (m) on the [0, W] x [0, H] map, row 0 the start.
-        evader_xy: (T, 2) evader positions (m), same rows.
-        query_steps: the rows of the position arrays at which each query is marked (ints in
-            [0, T - 1]). For records of ``rollout.play_episodes`` a query at step t reveals the
-            state after that step's move, which is row t + 1 when row 0 is the start.
-        distance: (T,) pursuer-evader distance (m); default: computed from the positions.
-        outcome: ``"capture"`` | ``"shot"`` | ``"timeout"``.
-        seed: the episode seed, shown in the panel title (optional).
-    """
-
-    pursuer_xy: np.ndarray
-    evader_xy: np.ndarray
-    query_steps: Sequence[int]
-    outcome: str
-    distance: np.ndarray | None = None
-    seed: int | None = None
-
-    def __post_init__(self) -> None:
-        pursuer = np.asarray(self.pursuer_xy, dtype=float)
-        evader = np.asarray(self.evader_xy, dtype=float)
-        if pursuer.ndim != 2 or pursuer.shape[1] != 2 or len(pursuer) < 1:
-            raise UsageError(f"trajectory pursuer_xy must have shape (T, 2), got {pursuer.shape}")
-        if evader.shape != pursuer.shape:
-            raise UsageError(f"trajectory evader_xy has shape {evader.shape}, pursuer_xy {pursuer.shape}")
-        steps = np.asarray(list(self.query_steps), dtype=float).reshape(-1)
-        if len(steps) and ((steps != np.round(steps)).any() or steps.min() < 0 or steps.max() >= len(pursuer)):
-            raise UsageError(f"trajectory query_steps must be row indices in [0, {len(pursuer) - 1}]")
-        if self.distance is None:
-            distance = np.linalg.norm(pursuer - evader, axis=1)
-        else:
-            distance = np.asarray(self.distance, dtype=float).reshape(-1)
-            if len(distance) != len(pursuer):
-                raise UsageError(f"trajectory distance has {len(distance)} steps, the positions {len(pursuer)}")
-        if self.outcome not in OUTCOMES:
-            raise UsageError(f"trajectory outcome {self.outcome!r} must be one of {', '.join(OUTCOMES)}")
-        object.__setattr__(self, "pursuer_xy", pursuer)
-        object.__setattr__(self, "evader_xy", evader)
-        object.__setattr__(self, "query_steps", steps.astype(np.int64))
-        object.__setattr__(self, "distance", distance)
-
-
 #: Replays example episodes of a run: called with the run id and the example episode records
 #: (rows of ``Store.episodes`` for the run's evaluation set, with their seeds).
 TrajectorySource = Callable[[str, pd.DataFrame], Sequence[Trajectory]]
-
-
-def _colors(labels: Sequence[str]) -> dict[str, Any]:
-    from matplotlib import colormaps
-
-    size = 10 if len(labels) <= 10 else 20  # tab20 keeps up to 20 lines apart
-    palette = colormaps[f"tab{size}"]
-    return {label: palette(i % size) for i, label in enumerate(labels)}
-
-
-def _save(fig: Figure, path: Path) -> Path:
-    FigureCanvasAgg(fig)
-    path = Path(path)
-    try:
-        fig.savefig(path, dpi=FIGURE_DPI, format="png")
-    except OSError as exc:
-        raise UsageError(f"cannot write figure {path}: {exc.strerror or exc}") from None
-    return path
 
 
 def _draw_curves(ax, part: pd.DataFrame, models: Sequence[str], colors: Mapping[str, Any], reference: str | None,
@@ -151,7 +83,7 @@ def plot_validation_curves(curves: pd.DataFrame, path: str | os.PathLike, refere
         raise UsageError("no validation curve points to plot")
     present = set(curves["model"])
     models = [m for m in (models or list(dict.fromkeys(curves["model"]))) if m in present]
-    colors = _colors(models)
+    colors = line_colors(models)
     if phases is None:
         ncols = min(3, len(shown))
         nrows = math.ceil(len(shown) / ncols)
@@ -165,7 +97,7 @@ def plot_validation_curves(curves: pd.DataFrame, path: str | os.PathLike, refere
             ax.set_visible(False)
         handles, names = axes.flat[0].get_legend_handles_labels()
         fig.legend(handles, names, loc="outside lower center", ncols=min(len(models), 4), frameon=False)
-        return _save(fig, Path(path))
+        return save_figure(fig, Path(path))
     rows = [m for m in models if m in phases][:max_rows]
     overlay = len(models) > 1 or not rows
     nrows = int(overlay) + len(rows)
@@ -195,7 +127,7 @@ def plot_validation_curves(curves: pd.DataFrame, path: str | os.PathLike, refere
     if overlay:
         handles, names = axes[0, 0].get_legend_handles_labels()
         fig.legend(handles, names, loc="outside lower center", ncols=min(len(models), 4), frameon=False)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def plot_cumulative_rewards(rewards: pd.DataFrame, path: str | os.PathLike, models: Sequence[str] | None = None,
@@ -213,7 +145,7 @@ def plot_cumulative_rewards(rewards: pd.DataFrame, path: str | os.PathLike, mode
     models = [m for m in (models or list(dict.fromkeys(rewards["model"]))) if m in present]
     config_of = {m: (configurations or {}).get(m, m) for m in models}
     configs = list(dict.fromkeys(config_of.values()))
-    colors = _colors(configs)
+    colors = line_colors(configs)
     counts = {c: sum(1 for m in models if config_of[m] == c) for c in configs}
     fig = Figure(figsize=(10.0, 4.0), layout="constrained")
     axes = fig.subplots(1, 2, squeeze=False)[0]
@@ -236,7 +168,7 @@ def plot_cumulative_rewards(rewards: pd.DataFrame, path: str | os.PathLike, mode
         ax.grid(alpha=0.3)
     handles, names = axes[0].get_legend_handles_labels()
     fig.legend(handles, names, loc="outside lower center", ncols=min(len(configs), 4), frameon=False)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def plot_ablation_biac(ablation: AblationSummary, path: str | os.PathLike) -> Path:
@@ -245,7 +177,7 @@ def plot_ablation_biac(ablation: AblationSummary, path: str | os.PathLike) -> Pa
     configs = ablation.configurations
     fig = Figure(figsize=(1.3 * len(configs) + 2.4, 3.6), layout="constrained")
     ax = fig.subplots()
-    colors = _colors(list(CONFIGURATIONS))
+    colors = line_colors(list(CONFIGURATIONS))
     x = np.arange(len(configs))
     for i, c in enumerate(configs):
         mv = ablation.metrics[c]["BIAC"]
@@ -266,7 +198,7 @@ def plot_ablation_biac(ablation: AblationSummary, path: str | os.PathLike) -> Pa
     ax.set_xlabel(f"who has the {ablation.component}")
     ax.set_title(f"BIAC per configuration ({ablation.method})")
     ax.grid(axis="y", alpha=0.3)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 # Inset boxes (axes fractions: x0, y0, w, h) in the four corners of a map panel, tried in this order.
@@ -330,7 +262,7 @@ def plot_trajectories(trajectories: Sequence[Trajectory], path: str | os.PathLik
     fig.legend(handles, names, loc="outside lower center", ncols=4, frameon=False)
     if title:
         fig.suptitle(title)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def example_episodes(episodes: pd.DataFrame, limit: int = MAX_TRAJECTORIES) -> pd.DataFrame:

@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import math
 import os
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import pandas as pd
-
 from peecctl.core.report.ablation import ablation_json
+from peecctl.core.report.cells import plain
 from peecctl.core.report.data import Report
 from peecctl.core.report.dynamics import dynamics_json
 from peecctl.core.report.figures import (
@@ -32,20 +29,6 @@ JSON_PARTS: tuple[tuple[str, Callable[[Report], Any]], ...] = (
     ("seeds", seeds_json),
     ("panel", panels_json),
 )
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if value is pd.NA:
-        return None
-    return value
 
 
 def report_json(report: Report, files: Sequence[str | os.PathLike] | None = None) -> dict:
@@ -92,4 +75,4 @@ def report_json(report: Report, files: Sequence[str | os.PathLike] | None = None
             data["figures"]["ablation_biac"] = by_name.get(ABLATION_FIGURE)
         if report.dynamics is not None and len(report.dynamics.rewards):
             data["figures"]["cumulative_rewards"] = by_name.get(REWARDS_FIGURE)
-    return _plain(data)
+    return plain(data)

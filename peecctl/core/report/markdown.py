@@ -5,11 +5,9 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from urllib.parse import quote
 
-from peecctl.core.errors import UsageError
 from peecctl.core.report.ablation import ablation_section
-from peecctl.core.report.cells import _row
+from peecctl.core.report.cells import table_row
 from peecctl.core.report.data import Report
 from peecctl.core.report.dynamics import dynamics_lines
 from peecctl.core.report.figures import (
@@ -26,6 +24,7 @@ from peecctl.core.report.figures import (
     plot_trajectories,
     plot_validation_curves,
 )
+from peecctl.core.report.output import check_output, figure_links, make_figures_dir, write_text
 from peecctl.core.report.panel import panel_section
 from peecctl.core.report.seeds import seeds_section
 from peecctl.core.report.table1 import significance_section, summary_section, table1_section
@@ -45,11 +44,11 @@ def header_lines(report: Report, figures: Mapping[str, str], skipped: Mapping[st
 
 def models_lines(report: Report, figures: Mapping[str, str], skipped: Mapping[str, str]) -> list[str]:
     """The Models table: a row per run with its evaluation set and episode count."""
-    out = ["## Models", "", _row(["Model", "Run", "Name", "Method", "Status", "Evaluation set", "Episodes"]),
+    out = ["## Models", "", table_row(["Model", "Run", "Name", "Method", "Status", "Evaluation set", "Episodes"]),
            "|" + "---|" * 7]
     for m in report.models:
         label = f"**{m.label}** (reference)" if m.reference else m.label
-        out.append(_row([label, f"`{m.run_id}`", m.name, m.method, m.status, f"`{m.eval_set}`", str(m.episodes)]))
+        out.append(table_row([label, f"`{m.run_id}`", m.name, m.method, m.status, f"`{m.eval_set}`", str(m.episodes)]))
     return out
 
 
@@ -103,28 +102,6 @@ def render_markdown(report: Report, figures: Mapping[str, str], skipped: Mapping
     return "\n".join(out) + "\n"
 
 
-def figures_dir(out_path: str | os.PathLike) -> Path:
-    """Where the figures of ``out_path`` go: ``<stem>_files/`` beside it (report.md -> report_files/)."""
-    out = Path(out_path)
-    return out.with_name(f"{out.stem}_files")
-
-
-def check_output(out_path: str | os.PathLike) -> Path:
-    """Refuse an output path the report cannot be written to, before any work is done."""
-    out = Path(out_path)
-    if out.is_dir():
-        raise UsageError(f"--out {out} is a folder; give a file name such as {out / 'report.md'}")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise UsageError(f"--out {out}: folder {parent} does not exist; create it first")
-    if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
-        raise UsageError(f"--out {out}: not writable here; choose another path")
-    folder = figures_dir(out)
-    if folder.exists() and not folder.is_dir():
-        raise UsageError(f"--out {out}: the figures go to {folder}, which is a file; remove it or pick another --out")
-    return out
-
-
 def write_report(report: Report, out_path: str | os.PathLike, trajectories: TrajectorySource | None = None,
                  *, max_trajectories: int = MAX_TRAJECTORIES) -> list[Path]:
     """Write the markdown and its PNG figures (in :func:`figures_dir`); returns [markdown, figures...].
@@ -135,11 +112,7 @@ def write_report(report: Report, out_path: str | os.PathLike, trajectories: Traj
     so the markdown and its folder move together.
     """
     out = check_output(out_path)
-    folder = figures_dir(out)
-    try:
-        folder.mkdir(exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"cannot create the figure folder {folder}: {exc.strerror or exc}") from None
+    folder = make_figures_dir(out)
     written: dict[str, Path] = {}
     skipped: dict[str, str] = {}
     if report.ablation is not None:
@@ -169,10 +142,5 @@ def write_report(report: Report, out_path: str | os.PathLike, trajectories: Traj
         stale = folder / name
         if stale not in written.values():
             stale.unlink(missing_ok=True)
-    links = {name: quote(f"{folder.name}/{path.name}") for name, path in written.items()}
-    text = render_markdown(report, links, skipped)
-    try:
-        out.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise UsageError(f"cannot write --out {out}: {exc.strerror or exc}") from None
+    write_text(out, render_markdown(report, figure_links(folder, written), skipped))
     return [out, *written.values()]

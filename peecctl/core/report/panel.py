@@ -5,41 +5,38 @@ against reference evaders, reference pursuers against its learned evader; the se
 ``panel-...`` that ``peecctl panel`` stores), the run's own panel is rebuilt from the store: its
 co-trained pair is the report's row, the reference-against-reference cells are played again
 (scripted players only, no network, under a second) on the same held-out seeds, and
-:func:`peecctl.core.panel.analyze_panel` gives the verdicts, one FDR family per run. Runs
+:func:`peecctl.core.experiments.panel.analyze_panel` gives the verdicts, one FDR family per run. Runs
 without panel cells are listed with the command that makes them.
 """
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from peecctl.core.agents.reference import (
-    REFERENCE_EVADERS,
-    reference_label,
-    reference_pursuer_names,
-    scripted_k,
-)
-from peecctl.core.config import from_dict
-from peecctl.core.crossplay import CrossplayRun
-from peecctl.core.metrics import format_value
-from peecctl.core.panel import (
+from peecctl.core.analysis.metrics import format_value
+from peecctl.core.experiments.evalsets import EvalSetId
+from peecctl.core.experiments.evaluation import evaluation_seeds
+from peecctl.core.experiments.panel import (
     EVADER,
-    PANEL_PREFIX,
     PURSUER,
     Cell,
     Entrant,
     Panel,
     PanelResult,
     analyze_panel,
-    panel_json,
     play_with_reference,
 )
-from peecctl.core.report.cells import _row
+from peecctl.core.experiments.runs import StoredRun, run_config
+from peecctl.core.report.cells import table_row
 from peecctl.core.report.data import Model, Report
-
-_HELD_OUT = re.compile(r"heldout-n(\d+)-s(\d+)")
+from peecctl.core.report.panel_page import panel_json
+from peecctl.core.simulation.reference import (
+    REFERENCE_EVADERS,
+    reference_label,
+    reference_pursuer_names,
+    scripted_k,
+)
 
 
 @dataclass
@@ -52,30 +49,31 @@ class ReferencePanels:
 
 
 def _panel_of(store, model: Model) -> PanelResult | None:
-    from peecctl.core.evaluation import evaluation_seeds
-
-    match = _HELD_OUT.match(model.eval_set)
-    if match is None or "+checkpoint=" in model.eval_set:
+    held_out = EvalSetId.read(model.eval_set)
+    if held_out is None or held_out.kind != "heldout" or held_out.checkpoint is not None:
         return None
-    base = model.eval_set.replace("heldout-", PANEL_PREFIX, 1)
+    base = held_out.with_(kind="panel")
     stored = set(store.eval_sets(model.run_id)["eval_set"])
-    found = {role: [] for role in (PURSUER, EVADER)}
-    ks = sorted(scripted_k(s.split("+pursuer=")[1]) for s in stored
-                if s.startswith(base + "+pursuer=scripted-k") and scripted_k(s.split("+pursuer=")[1]) is not None)
-    for name in reference_pursuer_names(ks):
-        if f"{base}+pursuer={name}" in stored:
-            found[PURSUER].append(name)
-    found[EVADER] = [name for name in REFERENCE_EVADERS if f"{base}+evader={name}" in stored]
+
+    def cell_set(role: str, name: str) -> str:
+        return str(base.with_(**{role: name}))
+
+    cells_of_base = [EvalSetId.read(s) for s in stored]
+    ks = sorted(scripted_k(c.pursuer) for c in cells_of_base
+                if c is not None and c.pursuer is not None and c.with_(pursuer=None) == base
+                and scripted_k(c.pursuer) is not None)
+    found = {PURSUER: [n for n in reference_pursuer_names(ks) if cell_set(PURSUER, n) in stored],
+             EVADER: [n for n in REFERENCE_EVADERS if cell_set(EVADER, n) in stored]}
     if not found[PURSUER] or not found[EVADER]:
         return None
     record = store.run(model.run_id)
-    config = from_dict(record["config"])
-    run = CrossplayRun(model.run_id, model.label, model.name, model.method, config, -1)
+    config = run_config(record)
+    run = StoredRun(model.run_id, model.label, model.name, model.method, config, -1)
     pursuers = [Entrant(PURSUER, model.label, run=run)] + [Entrant(PURSUER, reference_label(n), reference=n)
                                                            for n in found[PURSUER]]
     evaders = [Entrant(EVADER, model.label, run=run)] + [Entrant(EVADER, reference_label(n), reference=n)
                                                          for n in found[EVADER]]
-    episodes, eval_seed = int(match.group(1)), int(match.group(2))
+    episodes, eval_seed = held_out.episodes, held_out.eval_seed
     seeds = evaluation_seeds(eval_seed, episodes)
     cells = []
     for i, pursuer in enumerate(pursuers):
@@ -84,7 +82,7 @@ def _panel_of(store, model: Model) -> PanelResult | None:
                 owner, eval_set = model.run_id, model.eval_set
             elif pursuer.learned or evader.learned:
                 owner = model.run_id
-                eval_set = f"{base}+evader={evader.key}" if pursuer.learned else f"{base}+pursuer={pursuer.key}"
+                eval_set = cell_set(EVADER, evader.key) if pursuer.learned else cell_set(PURSUER, pursuer.key)
             else:
                 records = play_with_reference(config, None, pursuer.key, evader.key, seeds=seeds)
                 cells.append(Cell(i, j, None, None, records, True))
@@ -137,16 +135,16 @@ def panel_section(report: Report, figures: Mapping[str, str], skipped: Mapping[s
             "brackets: the best reference player of the same role against the same opponent.", ""]
     first = next(iter(panels.results.values()))
     evaders = [e.label if not e.learned else "own evader" for e in first.panel.evaders]
-    out += ["Learned pursuers, P_win:", "", _row(["model", *evaders]), "|" + "---|" * (len(evaders) + 1)]
+    out += ["Learned pursuers, P_win:", "", table_row(["model", *evaders]), "|" + "---|" * (len(evaders) + 1)]
     for label, result in panels.results.items():
         cells = [_with_best(result, 0, j, PURSUER) for j in range(len(result.panel.evaders))]
-        out.append(_row([label, *cells[: len(evaders)]]))
+        out.append(table_row([label, *cells[: len(evaders)]]))
     pursuers = [p.label for p in first.panel.pursuers if not p.learned and p.legal]
-    out += ["", "Learned evaders, P_win conceded:", "", _row(["model", *pursuers]),
+    out += ["", "Learned evaders, P_win conceded:", "", table_row(["model", *pursuers]),
             "|" + "---|" * (len(pursuers) + 1)]
     for label, result in panels.results.items():
         rows = [i for i, p in enumerate(result.panel.pursuers) if not p.learned and p.legal]
-        out.append(_row([label, *(_with_best(result, i, 0, EVADER) for i in rows[: len(pursuers)])]))
+        out.append(table_row([label, *(_with_best(result, i, 0, EVADER) for i in rows[: len(pursuers)])]))
     out += ["", "Verdicts (Mann-Whitney U on the per-episode outcomes, BH-FDR within each run's panel, "
             f"p < {report.alpha}):", ""]
     for result in panels.results.values():

@@ -7,12 +7,12 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from peecctl.core.ablation import FREE_KEYS, DetectedAblation
-from peecctl.core.metrics import UNDEFINED, MetricValue
-from peecctl.core.report.cells import _row
+from peecctl.core.analysis.metrics import UNDEFINED, MetricValue
+from peecctl.core.analysis.stats import N_BOOT, iqm, stratified_bootstrap_ci
+from peecctl.core.experiments.ablation import FREE_KEYS, DetectedAblation
+from peecctl.core.experiments.runs import format_param, model_labels
+from peecctl.core.report.cells import table_row
 from peecctl.core.report.data import Model, Report
-from peecctl.core.report.selection import _format_param, model_labels
-from peecctl.core.stats import N_BOOT, iqm, stratified_bootstrap_ci
 
 #: Across seeds: the per-seed metrics aggregated by their interquartile mean.
 SEED_METRICS = ("P_win", "P_shot", "P_timeout", "C_ratio")
@@ -83,14 +83,14 @@ def seed_summary(runs: Sequence[Mapping[str, Any]], params: Mapping[str, Mapping
     def seed_of(i: int) -> Any:
         return params.get(runs[i]["id"], {}).get("training.seed", runs[i].get("seed"))
 
-    if not any(len({_format_param(seed_of(i)) for i in g}) >= 2 for _, g in groups):
+    if not any(len({format_param(seed_of(i)) for i in g}) >= 2 for _, g in groups):
         return None
     notes: list[str] = []
     out = []
     for label, group in groups:
         ms = [models[i] for i in group]
         seeds = [seed_of(i) for i in group]
-        repeated = list(dict.fromkeys(_format_param(s) for s in seeds if seeds.count(s) > 1))
+        repeated = list(dict.fromkeys(format_param(s) for s in seeds if seeds.count(s) > 1))
         if repeated:
             notes.append(f"Across seeds, {label}: several runs have seed {', '.join(repeated)}; each counts as a seed.")
         values, centre, cis = {}, {}, {}
@@ -129,14 +129,14 @@ def seed_lines(report: Report) -> list[str]:
     """The "Across seeds" section: IQM and stratified bootstrap interval per configuration, then each seed."""
     sm = report.seeds
     names = list(sm.metrics)
-    out = ["", "## Across seeds", "", _row(["Model", "Seeds", *names]), "|" + "---|" * (2 + len(names))]
+    out = ["", "## Across seeds", "", table_row(["Model", "Seeds", *names]), "|" + "---|" * (2 + len(names))]
     for g in sm.groups:
         cells = []
         for n in names:
             ci = g.ci[n]
             interval = f" [{ci[0]:.3f}, {ci[1]:.3f}]" if ci is not None and all(map(math.isfinite, ci)) else ""
             cells.append(UNDEFINED if not math.isfinite(g.iqm[n]) else f"{g.iqm[n]:.3f}{interval}")
-        out.append(_row([g.label, str(len(g.runs)), *cells]))
+        out.append(table_row([g.label, str(len(g.runs)), *cells]))
     out += ["", (
         "Per configuration (runs that differ only in `training.seed`): the interquartile mean (IQM, the mean of "
         "the middle 50% of the per-seed values, int(0.25 n) cut from each end, so with fewer than 4 seeds it is "
@@ -145,10 +145,10 @@ def seed_lines(report: Report) -> list[str]:
         f"generator seed {sm.seed}; Agarwal et al. 2021, \"Deep RL at the edge of the statistical precipice\"). "
         "No interval with one seed; with few seeds the interval is coarse (it can only take values the seeds' "
         "resamples produce)."
-    ), "", "### Per seed", "", _row(["Model", "Seed", "Run", *names]), "|" + "---|" * (3 + len(names))]
+    ), "", "### Per seed", "", table_row(["Model", "Seed", "Run", *names]), "|" + "---|" * (3 + len(names))]
     for g in sm.groups:
         for i, (seed, run_id) in enumerate(zip(g.seeds, g.run_ids, strict=True)):
-            out.append(_row([g.label, _format_param(seed), f"`{run_id}`",
+            out.append(table_row([g.label, format_param(seed), f"`{run_id}`",
                              *(UNDEFINED if not math.isfinite(g.values[n][i]) else f"{g.values[n][i]:.3f}"
                                for n in names)]))
     return out

@@ -7,7 +7,7 @@ from typing import Any
 
 import pandas as pd
 
-from peecctl.core.metrics import (
+from peecctl.core.analysis.metrics import (
     GROUPS,
     METRIC_GROUPS,
     METRIC_NAMES,
@@ -16,9 +16,9 @@ from peecctl.core.metrics import (
     format_metric,
     metric_spec,
 )
-from peecctl.core.report.cells import _row
+from peecctl.core.analysis.stats import ALPHA, describe_comparison, format_p
+from peecctl.core.report.cells import table_row
 from peecctl.core.report.data import Report, Sentence
-from peecctl.core.stats import ALPHA, describe_comparison, format_p
 
 
 def summary_sentences(
@@ -32,7 +32,7 @@ def summary_sentences(
 
     First which model has the highest P_win; then, per other model, the P_win comparison
     (always, as the headline) and every other tested metric whose difference is significant
-    (FDR p < alpha). Sentences come from :func:`peecctl.core.stats.describe_comparison`; a
+    (FDR p < alpha). Sentences come from :func:`peecctl.core.analysis.stats.describe_comparison`; a
     P_win difference that is not significant says so.
     """
     out: list[Sentence] = []
@@ -69,7 +69,7 @@ def _grouped_header(names: Sequence[str]) -> list[str]:
     for g in groups:
         members = [n for n in METRIC_GROUPS[g] if n in names]
         top += [g] + [""] * (len(members) - 1)
-    return [_row(top), "|" + "---|" * len(top), _row(["**Model**"] + [f"**{n}**" for n in names])]
+    return [table_row(top), "|" + "---|" * len(top), table_row(["**Model**"] + [f"**{n}**" for n in names])]
 
 
 def _grouped_names(per_episode_only: bool = False) -> list[str]:
@@ -83,7 +83,7 @@ def table1_lines(report: Report) -> list[str]:
     lines = _grouped_header(names)
     for m in report.models:
         label = f"**{m.label}**" if m.reference else m.label
-        lines.append(_row([label] + [format_metric(report.metrics[m.label][n]) for n in names]))
+        lines.append(table_row([label] + [format_metric(report.metrics[m.label][n]) for n in names]))
     return lines
 
 
@@ -105,7 +105,7 @@ def significance_lines(report: Report) -> list[str]:
         if m.reference:
             continue
         cells = [significance_cell(table.loc[(m.label, n)]) for n in names]
-        lines.append(_row([m.label] + cells))
+        lines.append(table_row([m.label] + cells))
     return lines
 
 

@@ -1,11 +1,11 @@
 """Gymnasium views of the PEEC game, registered as ``peecctl/PEEC-Pursuer-v0`` and ``peecctl/PEEC-Evader-v0``.
 
 Each view lets one player act while the other is driven by a policy given at construction.
-All views run on :class:`~peecctl.core.game.PEECGame` (B = 1 for the single-episode envs,
+All views run on :class:`~peecctl.core.simulation.game.PEECGame` (B = 1 for the single-episode envs,
 B = num_envs for the vector envs), so there is one game core and no copied constants. The
 single-episode envs step a :class:`SingleEpisode` (the game and its Mediator, reset and step
 with both players' actions, the info dicts), which the PettingZoo view
-(:mod:`peecctl.core.pettingzoo_env`, both players acting) steps too.
+(:mod:`peecctl.core.simulation.pettingzoo_env`, both players acting) steps too.
 
 | id | action | the other player |
 |---|---|---|
@@ -13,7 +13,7 @@ with both players' actions, the info dicts), which the PettingZoo view
 | ``peecctl/PEEC-Evader-v0`` | ``Box([-1], [1])``: steering | ``pursuer_policy(obs) -> ((1,), int)`` |
 
 The observation is the acting player's internal state from the Mediator
-(:data:`~peecctl.core.mediator.OBSERVATION_FIELDS`, 18 floats); the other player's policy sees
+(:data:`~peecctl.core.simulation.mediator.OBSERVATION_FIELDS`, 18 floats); the other player's policy sees
 its own internal state. Rewards are the acting player's (SPEC section 2). ``terminated`` is a
 capture or a shot, ``truncated`` the time limit T/dt.
 
@@ -42,11 +42,11 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from peecctl.core.agents.scripted import ScriptedEvader, ScriptedPursuer
-from peecctl.core.config import PEECConfig
-from peecctl.core.features import feature_bounds
-from peecctl.core.game import OUTCOME_NAMES, PEECGame, Starts, StepInfo
-from peecctl.core.mediator import OBSERVATION_DIM, Mediator, observation_bounds
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.simulation.features import feature_bounds
+from peecctl.core.simulation.game import OUTCOME_NAMES, PEECGame, Starts, StepInfo
+from peecctl.core.simulation.mediator import OBSERVATION_DIM, Mediator, observation_bounds
+from peecctl.core.simulation.scripted import ScriptedEvader, ScriptedPursuer
 
 PURSUER_ID = "peecctl/PEEC-Pursuer-v0"
 EVADER_ID = "peecctl/PEEC-Evader-v0"
@@ -76,7 +76,7 @@ def _pins(options: dict | None, strict: bool = True) -> dict:
 def view_config(config: PEECConfig | None) -> PEECConfig:
     """The config a view runs: the given one (a run's config: its players' derived features), or
     SPEC's game with SPEC's 18-field internal states (no derived features: those are part of
-    peecctl's learning recipe, docs/learning.md, not of the game)."""
+    peecctl's learning recipe, docs/recipe.md, not of the game)."""
     if config is not None:
         return config
     config = PEECConfig()
@@ -90,7 +90,7 @@ def _features(config: PEECConfig) -> dict[str, tuple[str, ...]]:
     return {role: tuple(getattr(config.agents, role).features) for role in ("pursuer", "evader")}
 
 
-def _observation_space(config: PEECConfig, player: str) -> spaces.Box:
+def observation_space(config: PEECConfig, player: str) -> spaces.Box:
     """SPEC's 18 fields, then the player's derived features."""
     low, high = observation_bounds(config.game)
     feature_low, feature_high = feature_bounds(_features(config)[player])
@@ -175,7 +175,7 @@ class _PEECEnv(gym.Env):
     def __init__(self, config: PEECConfig | None = None):
         self.episode = SingleEpisode(config)
         self.config = self.episode.config
-        self.observation_space = _observation_space(self.config, self.player)
+        self.observation_space = observation_space(self.config, self.player)
 
     @property
     def game(self) -> PEECGame:
@@ -249,7 +249,7 @@ class _PEECVectorEnv(VectorEnv):
         self.num_envs = num_envs
         self.game = PEECGame(num_envs, self.config.game, self.config.rewards)
         self.mediator = Mediator(self.game, _features(self.config))
-        self.single_observation_space = _observation_space(self.config, self.player)
+        self.single_observation_space = observation_space(self.config, self.player)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._needs_reset = np.zeros(num_envs, dtype=bool)

@@ -1,6 +1,6 @@
 """Derived features of a player's internal state (SPEC section 3): functions of its other fields alone.
 
-The Mediator builds SPEC's 18 fields (:data:`peecctl.core.mediator.OBSERVATION_FIELDS`) and
+The Mediator builds SPEC's 18 fields (:data:`peecctl.core.simulation.mediator.OBSERVATION_FIELDS`) and
 appends, per player, the derived features its config names (``agents.<player>.features``),
 in the order of :data:`DERIVED_FEATURES`. Each is computed from the 18 fields of the same
 row and the map size only, so a feature never carries information the player does not have.
@@ -21,8 +21,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from peecctl.core.config import GameConfig
-from peecctl.core.fields import FIELD, OBSERVATION_DIM
+from peecctl.core.foundation.config import GameConfig
+from peecctl.core.simulation.fields import FIELD, OBSERVATION_DIM
 
 #: evader_reach is clipped to this (like sigma: beyond the map's diagonal it says nothing more).
 REACH_MAX = 2.0

@@ -1,14 +1,14 @@
 """The fields of a player's internal state (SPEC section 3), by name, and their bounds.
 
-The Mediator (:mod:`peecctl.core.mediator`) builds them; derived features
-(:mod:`peecctl.core.features`) are appended after them.
+The Mediator (:mod:`peecctl.core.simulation.mediator`) builds them; derived features
+(:mod:`peecctl.core.simulation.features`) are appended after them.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from peecctl.core.config import GameConfig
+from peecctl.core.foundation.config import GameConfig
 
 #: The internal state, one float per name, in this order (SPEC section 3).
 OBSERVATION_FIELDS = (

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from peecctl.core.config import GameConfig, RewardConfig
+from peecctl.core.foundation.config import GameConfig, RewardConfig
 
 # Outcome codes, per episode.
 RUNNING, CAPTURE, SHOT, TIMEOUT = 0, 1, 2, 3

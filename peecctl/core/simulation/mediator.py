@@ -12,15 +12,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from peecctl.core.features import derived_features, observation_dim
-from peecctl.core.fields import (
+from peecctl.core.simulation.features import derived_features, observation_dim
+from peecctl.core.simulation.fields import (
     FIELD,
     OBSERVATION_DIM,
     OBSERVATION_FIELDS,
     SIGMA_MAX,
     observation_bounds,
 )
-from peecctl.core.game import EVADER, PURSUER, PEECGame, StepInfo
+from peecctl.core.simulation.game import EVADER, PURSUER, PEECGame, StepInfo
 
 __all__ = ["FIELD", "OBSERVATION_DIM", "OBSERVATION_FIELDS", "SIGMA_MAX", "Mediator", "OpponentEstimate",
            "observation_bounds"]
@@ -49,7 +49,7 @@ class Mediator:
     pursuer survives; then both players see the full state, so t0 is shared.
 
     ``features`` maps "pursuer" / "evader" to the derived features
-    (:mod:`peecctl.core.features`) appended to that player's internal state (default: none).
+    (:mod:`peecctl.core.simulation.features`) appended to that player's internal state (default: none).
 
     Both players' internal states are built in one pass per field into a buffer with one row
     per field (contiguous), then transposed into the (B, fields) arrays handed out. The fields

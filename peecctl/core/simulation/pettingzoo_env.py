@@ -2,8 +2,8 @@
 
 For multi-agent libraries (RLlib's multi-agent API, TorchRL, BenchMARL, SuperSuit): agents
 ``pursuer`` and ``evader``, each with the space of its Gymnasium view
-(:mod:`peecctl.core.envs`), stepped on the same :class:`~peecctl.core.envs.SingleEpisode`
-(one :class:`~peecctl.core.game.PEECGame` with B = 1 and its Mediator).
+(:mod:`peecctl.core.simulation.envs`), stepped on the same :class:`~peecctl.core.simulation.envs.SingleEpisode`
+(one :class:`~peecctl.core.simulation.game.PEECGame` with B = 1 and its Mediator).
 
 | agent | action | observation |
 |---|---|---|
@@ -33,11 +33,11 @@ import gymnasium as gym
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
-from peecctl.core.config import PEECConfig
-from peecctl.core.envs import (
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.simulation.envs import (
     SingleEpisode,
-    _observation_space,
     evader_action_space,
+    observation_space,
     pursuer_action_space,
 )
 
@@ -63,7 +63,7 @@ class PEECParallelEnv(ParallelEnv):
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
         self.render_mode = None
-        self._observation_spaces = {agent: _observation_space(self.config, agent) for agent in AGENTS}
+        self._observation_spaces = {agent: observation_space(self.config, agent) for agent in AGENTS}
         self._action_spaces = {"pursuer": pursuer_action_space(), "evader": evader_action_space()}
         self._np_random: Any = None
 

@@ -2,12 +2,12 @@
 
 | name | role | plays |
 |---|---|---|
-| ``scripted-k{K}`` | pursuer | :class:`~peecctl.core.agents.scripted.ScriptedPursuer` (K): steers at the estimate (the last observed evader position: no opponent model) with a = clip(2 x heading error, -1, 1) and queries at t = K, 2K, ... (K = 0: never) |
+| ``scripted-k{K}`` | pursuer | :class:`~peecctl.core.simulation.scripted.ScriptedPursuer` (K): steers at the estimate (the last observed evader position: no opponent model) with a = clip(2 x heading error, -1, 1) and queries at t = K, 2K, ... (K = 0: never) |
 | ``oracle`` | pursuer | the same steering towards the evader's *true* position; never queries, so it is never shot. Not a legal player: an upper reference of how catchable an evader is |
-| ``flee`` | evader | :class:`~peecctl.core.agents.scripted.ScriptedEvader`: turns away from the pursuer's last known position and from walls closer than 0.12 W |
-| ``random-steering`` | evader | :class:`~peecctl.core.agents.scripted.RandomSteeringEvader`: a ~ U(-1, 1) every step, from a hash of a fixed seed and its internal state |
+| ``flee`` | evader | :class:`~peecctl.core.simulation.scripted.ScriptedEvader`: turns away from the pursuer's last known position and from walls closer than 0.12 W |
+| ``random-steering`` | evader | :class:`~peecctl.core.simulation.scripted.RandomSteeringEvader`: a ~ U(-1, 1) every step, from a hash of a fixed seed and its internal state |
 
-Every one is a :class:`peecctl.core.rollout.Player`, so it plays wherever a learned player
+Every one is a :class:`peecctl.core.simulation.rollout.Player`, so it plays wherever a learned player
 does (``play_episodes``, the co-training loop's opponents, ``peecctl panel``).
 """
 
@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from peecctl.core.agents.scripted import RandomSteeringEvader, ScriptedEvader, ScriptedPursuer
-from peecctl.core.config import GameConfig
-from peecctl.core.errors import UsageError
-from peecctl.core.fields import FIELD
-from peecctl.core.rollout import ScriptedPlayer
+from peecctl.core.foundation.config import GameConfig
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.simulation.fields import FIELD
+from peecctl.core.simulation.rollout import ScriptedPlayer
+from peecctl.core.simulation.scripted import RandomSteeringEvader, ScriptedEvader, ScriptedPursuer
 
 #: The query periods k of the scripted reference pursuers (SPEC 4b); 0: never queries.
 REFERENCE_KS = (0, 10, 20, 40, 100)
@@ -36,7 +36,7 @@ _SCRIPTED = "scripted-k"
 class OraclePursuer(ScriptedPlayer):
     """Steers as the scripted pursuer does, but towards the evader's true position.
 
-    ``sees_opponent`` asks :func:`peecctl.core.rollout.step_players` for the true position as
+    ``sees_opponent`` asks :func:`peecctl.core.simulation.rollout.step_players` for the true position as
     its estimate (sigma 0) on every step; its queries are always 0, whatever the steering
     policy would ask, so it can never be shot.
     """

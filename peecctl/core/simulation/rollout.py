@@ -22,10 +22,10 @@ from typing import Protocol
 import numpy as np
 import pandas as pd
 
-from peecctl.core.config import PEECConfig
-from peecctl.core.game import OUTCOME_NAMES, PEECGame, StepInfo
-from peecctl.core.mediator import FIELD, Mediator, OpponentEstimate
-from peecctl.core.threads import side_by_side
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.foundation.threads import side_by_side
+from peecctl.core.simulation.game import OUTCOME_NAMES, PEECGame, StepInfo
+from peecctl.core.simulation.mediator import FIELD, Mediator, OpponentEstimate
 
 #: :func:`play_episodes` drops finished episodes from the batch once this share of it has finished
 #: (an eighth: the networks' cost is about proportional to the lanes, the cut costs a few index copies) ...
@@ -53,7 +53,7 @@ class Player(Protocol):
         """Evader: steering (B,). Pursuer: (steering (B,), query (B,)).
 
         A player may also set ``features`` (the derived features its internal state carries, see
-        :mod:`peecctl.core.features`; none by default) and ``sees_opponent = True`` (its estimate
+        :mod:`peecctl.core.simulation.features`; none by default) and ``sees_opponent = True`` (its estimate
         is then the opponent's true position: the oracle reference pursuer, see :func:`_estimate`)."""
 
 

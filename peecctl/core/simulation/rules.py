@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from peecctl.core.config import GameConfig
-from peecctl.core.game import episode_uniforms, splitmix64
-from peecctl.core.mediator import FIELD
+from peecctl.core.foundation.config import GameConfig
+from peecctl.core.simulation.game import episode_uniforms, splitmix64
+from peecctl.core.simulation.mediator import FIELD
 
 
 def step_index(obs: np.ndarray, game: GameConfig) -> np.ndarray:

@@ -4,7 +4,7 @@ default opponents of the Gymnasium views.
 Each works on batches of internal states (B, obs_dim) from the Mediator and accepts a single
 observation (obs_dim,) too; they read only SPEC section 3's fields (the first
 OBSERVATION_DIM columns), so an internal state with derived features appended works as well.
-:mod:`peecctl.core.agents.reference` turns them into the named reference players.
+:mod:`peecctl.core.simulation.reference` turns them into the named reference players.
 
 The two scripted players compute each row from that row alone, field by field, whatever the
 memory layout: ``column_major = True`` tells the Gymnasium vector views to hand them their
@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from peecctl.core.agents.rules import observation_uniforms
-from peecctl.core.config import GameConfig
-from peecctl.core.game import wrap_angle
-from peecctl.core.mediator import FIELD
+from peecctl.core.foundation.config import GameConfig
+from peecctl.core.simulation.game import wrap_angle
+from peecctl.core.simulation.mediator import FIELD
+from peecctl.core.simulation.rules import observation_uniforms
 
 #: Proportional steering gain: a = clip(gain * heading error in rad, -1, 1).
 STEERING_GAIN = 2.0

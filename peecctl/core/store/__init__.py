@@ -3,7 +3,7 @@
 See docs/store.md for the schema and how to move runs.db between machines.
 """
 
-from peecctl.core.errors import (
+from peecctl.core.foundation.errors import (
     AmbiguousRun,
     CheckpointError,
     DatabaseMissing,

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
-from peecctl.core.errors import CheckpointError, UsageError
+from peecctl.core.foundation.errors import CheckpointError, UsageError
 
 if TYPE_CHECKING:
     from peecctl.core.store.store import Store
@@ -77,6 +77,7 @@ def write_atomic(obj: Any, path: str | os.PathLike) -> tuple[str, int]:
 
     Returns (sha256, size in bytes) of what was written.
     """
+    # lazy: store commands that read no checkpoint start without torch
     import torch
 
     path = Path(path)
@@ -159,6 +160,7 @@ def find_checkpoint(store: Store, run_id: str, *, step: int | None = None, name:
 
 def load_verified(file: str | os.PathLike, sha256: str, *, map_location: Any = "cpu") -> Any:
     """``torch.load(file, weights_only=True)`` after checking the file's sha256 is ``sha256``."""
+    # lazy: store commands that read no checkpoint start without torch
     import torch
 
     file = Path(file)

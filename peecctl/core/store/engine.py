@@ -32,7 +32,7 @@ from sqlalchemy.engine import URL, Engine, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError, OperationalError
 from sqlalchemy.pool import NullPool
 
-from peecctl.core.errors import StoreError, StoreUnavailable
+from peecctl.core.foundation.errors import StoreError, StoreUnavailable
 
 DEFAULT_DB = "runs.db"
 DB_ENV = "PEECCTL_DB"

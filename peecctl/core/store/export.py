@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from peecctl.core.errors import UsageError
+from peecctl.core.foundation.errors import UsageError
 
 FORMATS = ("csv", "json", "parquet")
 
@@ -72,6 +72,7 @@ def frame_to_json(frame: pd.DataFrame) -> str:
 def write_parquet(frame: pd.DataFrame, out: str | os.PathLike) -> None:
     """A Parquet file; list cells stay lists, dict cells become JSON text. Needs pyarrow."""
     try:
+        # lazy: pyarrow is an optional extra (peecctl[parquet])
         import pyarrow  # noqa: F401
     except ImportError:
         raise UsageError("writing Parquet needs pyarrow: pip install 'peecctl[parquet]', or use --format csv") from None

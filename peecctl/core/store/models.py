@@ -80,6 +80,8 @@ class Run(Base):
     status: Mapped[str] = mapped_column(sa.String(16), index=True)
     config: Mapped[dict] = mapped_column(Json)  # the resolved config, nested (config.to_dict)
     config_hash: Mapped[str | None] = mapped_column(sa.String(64), index=True)
+    # config.CONFIG_SCHEMA when the run was stored; NULL: stored before configs had a schema
+    config_schema: Mapped[int | None] = mapped_column(sa.Integer())
     seed: Mapped[int | None] = mapped_column(sa.BigInteger())
     device: Mapped[str | None] = mapped_column(sa.String(100))
     git_commit: Mapped[str | None] = mapped_column(sa.String(40))

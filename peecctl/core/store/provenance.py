@@ -11,8 +11,6 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
-import peecctl
-
 _GIT_TIMEOUT_S = 5
 
 
@@ -32,7 +30,7 @@ def git_state(path: Path | None = None) -> tuple[str | None, bool | None]:
     ``(None, None)`` when it is not in a git checkout or git is missing (e.g. a wheel install).
     Dirty means tracked files differ from the commit; untracked files do not count.
     """
-    cwd = path or Path(peecctl.__file__).resolve().parent
+    cwd = path or Path(__file__).resolve().parents[2]  # the peecctl package folder
     commit = _git("rev-parse", "HEAD", cwd=cwd)
     if commit is None:
         return None, None

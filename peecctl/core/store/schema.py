@@ -23,7 +23,7 @@ from alembic.script import ScriptDirectory
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import DatabaseError
 
-from peecctl.core.errors import SchemaVersionError
+from peecctl.core.foundation.errors import SchemaVersionError
 from peecctl.core.store.engine import (
     connection_error,
     display_url,

@@ -15,12 +15,12 @@ unique id prefix, or a name) into one.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
 import shlex
 import shutil
+import sqlite3
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -35,14 +35,22 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from peecctl.core.config import PEECConfig, config_hash, flatten, to_dict
-from peecctl.core.errors import (
+from peecctl.core.foundation.config import (
+    CONFIG_SCHEMA,
+    PEECConfig,
+    config_hash,
+    flatten,
+    to_dict,
+    tree_hash,
+)
+from peecctl.core.foundation.errors import (
     AmbiguousRun,
     DatabaseMissing,
     RunNotFound,
     RunStillRunning,
     UsageError,
 )
+from peecctl.core.store.checkpoints import RESUME_NAME, load_checkpoint, save_checkpoint
 from peecctl.core.store.engine import (
     ARTIFACTS_ENV,
     DB_ENV,
@@ -53,6 +61,7 @@ from peecctl.core.store.engine import (
     sqlite_path,
     write_engine,
 )
+from peecctl.core.store.lifecycle import HEARTBEAT_INTERVAL_S, RunRecorder
 from peecctl.core.store.models import (
     RUN_STATUSES,
     Artifact,
@@ -104,12 +113,6 @@ def utcnow() -> datetime:
 def new_run_id() -> str:
     """12 hex digits of a random UUID: short to type, collisions need ~10^7 runs in one store."""
     return uuid.uuid4().hex[:12]
-
-
-def _hash_nested(config: dict) -> str:
-    # Identical to config.config_hash(c) for config == to_dict(c), which a test checks.
-    text = json.dumps(config, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _flatten_nested(config: Mapping, prefix: str = "") -> dict[str, Any]:
@@ -282,7 +285,6 @@ class Store:
     def backup(self, dest: str | os.PathLike) -> Path:
         """A consistent copy of a SQLite runs.db at ``dest``, taken with SQLite's online backup
         (safe while runs are writing; the copy has no -wal file to forget). Not the artifacts."""
-        import sqlite3
 
         source = sqlite_path(self.url)
         if source is None:
@@ -402,7 +404,7 @@ class Store:
                 seed = config.training.seed
         elif config is not None:
             nested = _plain(dict(config))
-            flat, digest = _flatten_nested(nested), _hash_nested(nested)
+            flat, digest = _flatten_nested(nested), tree_hash(nested)
         else:
             nested, flat, digest = {}, {}, None
         run_id = run_id or new_run_id()
@@ -416,6 +418,7 @@ class Store:
             session.add(Run(
                 id=run_id, name=name, experiment_id=self._experiment_id(session, experiment),
                 method=method, status=RunStatus.RUNNING.value, config=nested, config_hash=digest,
+                config_schema=CONFIG_SCHEMA if config is not None else None,
                 seed=None if seed is None else int(seed), device=device, created_at=now,
                 started_at=now, heartbeat_at=now, retry_of=retry_of, deleted=False, **info,
             ))
@@ -442,7 +445,6 @@ class Store:
         ``create_kwargs`` are those of :meth:`create_run`. See :mod:`lifecycle` for how the
         run ends FINISHED, FAILED or KILLED.
         """
-        from peecctl.core.store.lifecycle import HEARTBEAT_INTERVAL_S, RunRecorder
 
         run_id = self.create_run(method, **create_kwargs)
         return RunRecorder(
@@ -466,7 +468,6 @@ class Store:
         process's; ``started_at`` stays the first start. A new run that repeats an old one
         from scratch is ``create_run(..., retry_of=old_id)`` instead.
         """
-        from peecctl.core.store.lifecycle import HEARTBEAT_INTERVAL_S, RunRecorder
 
         status = self.run(run_id)["status"]
         if status not in (RunStatus.KILLED.value, RunStatus.FAILED.value):
@@ -616,12 +617,15 @@ class Store:
         return frame
 
     def run(self, run_id: str) -> dict:
-        """Everything about one run: the ``RUN_COLUMNS`` fields plus ``config`` (nested dict)."""
+        """Everything about one run: the ``RUN_COLUMNS`` fields plus ``config`` (nested dict) and
+        ``config_schema`` (the schema it was stored with; None: before configs had one)."""
         frame = self._run_rows(self._run_select().where(Run.id == run_id))
         if not len(frame):
             raise RunNotFound(f"no run has the id {run_id!r}; see `peecctl runs list{self.db_hint}`")
         record = {k: (None if _missing(v) else v) for k, v in frame.iloc[0].to_dict().items()}
-        record["config"] = self._read(sa.select(Run.config).where(Run.id == run_id))[0]["config"] or {}
+        stored = self._read(sa.select(Run.config, Run.config_schema).where(Run.id == run_id))[0]
+        record["config"] = stored["config"] or {}
+        record["config_schema"] = stored["config_schema"]
         return record
 
     def training_progress(self, run_ids: Sequence[str]) -> pd.DataFrame:
@@ -860,10 +864,11 @@ class Store:
         """Store a run's per-episode records of one evaluation set, replacing any stored before.
 
         Columns (any subset but ``outcome`` is required): ``EPISODE_INPUT_COLUMNS``, e.g. the
-        frame of :func:`peecctl.core.simulation.play_episodes`. ``episode_index`` defaults to
+        frame of :func:`peecctl.core.experiments.simulate.play_episodes`. ``episode_index`` defaults to
         the row position; list columns take lists or arrays; ``sigma_*`` are per-step series;
         ``extra`` is a JSON-ready dict. Returns the number of episodes stored.
         """
+        eval_set = str(eval_set)  # an EvalSetId or its text
         if not eval_set or len(eval_set) > 100:
             raise UsageError(f"eval_set {eval_set!r} must have 1 to 100 characters")
         records = episodes.to_dict("records") if isinstance(episodes, pd.DataFrame) else list(episodes)
@@ -924,7 +929,7 @@ class Store:
             self._require_run(one)
         stmt = sa.select(*(getattr(Episode, c) for c in EPISODE_COLUMNS)).where(Episode.run_id.in_(ids))
         if eval_set is not None:
-            stmt = stmt.where(Episode.eval_set == eval_set)
+            stmt = stmt.where(Episode.eval_set == str(eval_set))
         stmt = stmt.order_by(Episode.run_id, Episode.eval_set, Episode.episode_index)
         rows = []
         for r in self._read(stmt):
@@ -977,20 +982,17 @@ class Store:
     def save_checkpoint(self, run_id: str, obj: Any, *, step: int | None = None, name: str | None = None,
                         keep_last: int | None = None):
         """:func:`checkpoints.save_checkpoint` into this store."""
-        from peecctl.core.store.checkpoints import save_checkpoint
 
         return save_checkpoint(self, run_id, obj, step=step, name=name, keep_last=keep_last)
 
     def load_checkpoint(self, run_id: str, *, step: int | None = None, name: str | None = None,
                         map_location: Any = "cpu") -> Any:
         """:func:`checkpoints.load_checkpoint` from this store (sha256-verified, weights only)."""
-        from peecctl.core.store.checkpoints import load_checkpoint
 
         return load_checkpoint(self, run_id, step=step, name=name, map_location=map_location)
 
     def load_resume_state(self, run_id: str, *, map_location: Any = "cpu") -> Any:
         """The run's whole training state, the checkpoint training writes as ``resume.pt``."""
-        from peecctl.core.store.checkpoints import RESUME_NAME
 
         return self.load_checkpoint(run_id, name=RESUME_NAME, map_location=map_location)
 

@@ -17,7 +17,7 @@ continuous latent action that TD3 learns, and decodes it back:
   is measured as the central ``hyar.latent_range`` percent (2nd to 98th percentile at 96) of
   the sampled latents of ``hyar.latent_range_batch`` replayed transitions; the actor's
   z_hat in [-1, 1] is mapped linearly onto that range before decoding;
-- recurrent TD3 (:class:`peecctl.core.agents.td3.RecurrentTD3`'s update, targets, policy
+- recurrent TD3 (:class:`peecctl.core.learning.agents.td3.RecurrentTD3`'s update, targets, policy
   smoothing and delay, reused as they are) over the latent action (e_hat, z_hat) in
   [-1, 1]^(embedding_dim + latent_dim): the actor outputs it, the twin critics
   Q(history, e_hat, z_hat) score it;
@@ -26,7 +26,7 @@ continuous latent action that TD3 learns, and decodes it back:
   by the current encoder's mean of (u, E[k], s), mapped back through the current latent
   range, and e_hat by E[k] wherever it no longer decodes to k.
 
-Schedule (valid transitions of all lanes, like :class:`peecctl.core.agents.shadow.ShadowPlayer`):
+Schedule (valid transitions of all lanes, like :class:`peecctl.core.learning.agents.shadow.ShadowPlayer`):
 uniform random k and u for the first ``td3.warmup_steps``; then the VAE is pre-trained for
 ``hyar.vae_pretrain_updates`` updates on that experience, and one TD3 update follows per
 ``td3.update_every`` transitions, one VAE update per ``hyar.vae_update_every`` TD3 updates.
@@ -57,18 +57,18 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from peecctl.core.agents.networks import (
+from peecctl.core.foundation.config import AgentConfig, PEECConfig
+from peecctl.core.learning.agents.networks import (
     adam,
     autocast,
     build_seeded,
     learner_seeds,
     random_discrete,
 )
-from peecctl.core.agents.player import LearningPlayer
-from peecctl.core.agents.ppo import masked_mean
-from peecctl.core.agents.replay import SequenceBatch, SequenceReplay
-from peecctl.core.agents.td3 import RecurrentTD3
-from peecctl.core.config import AgentConfig, PEECConfig
+from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.agents.ppo import masked_mean
+from peecctl.core.learning.agents.replay import SequenceBatch, SequenceReplay
+from peecctl.core.learning.agents.td3 import RecurrentTD3
 
 DISCRETE_ACTIONS = 2  # k = 0: no query, k = 1: query
 STEER, QUERY, LATENT = 0, 1, 2  # columns of a replayed action: u, k, then the latent action

@@ -16,7 +16,7 @@ computed from the stored pre-squash sample x (never from atanh(u), which is unbo
 |u| = 1): ``squashed_gaussian_log_prob``. The Jacobian term depends on x only, so it cancels
 in PPO's ratio; it is kept so the stored numbers are true log-densities of u.
 
-Everything else is :class:`peecctl.core.agents.ppo.RecurrentPPO`'s (this learner is a
+Everything else is :class:`peecctl.core.learning.agents.ppo.RecurrentPPO`'s (this learner is a
 subclass): the rollout of whole-episode sequences with the memory state it began from, GAE
 with terminated / truncated kept apart (a truncated step bootstraps V of its final
 observation), advantages normalised over valid steps, ``ppo.epochs`` x ``ppo.minibatches``
@@ -62,7 +62,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from peecctl.core.agents.networks import (
+from peecctl.core.foundation.config import AgentConfig, PEECConfig
+from peecctl.core.learning.agents.networks import (
     ACTIVATIONS,
     MemoryCore,
     SequenceNet,
@@ -72,8 +73,8 @@ from peecctl.core.agents.networks import (
     learner_seeds,
     start_near_probability,
 )
-from peecctl.core.agents.player import LearningPlayer
-from peecctl.core.agents.ppo import (
+from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.agents.ppo import (
     RecurrentPPO,
     RolloutBuffer,
     bernoulli_entropy,
@@ -82,8 +83,7 @@ from peecctl.core.agents.ppo import (
     masked_mean,
     query_decision,
 )
-from peecctl.core.agents.replay import EpisodeSequences
-from peecctl.core.config import AgentConfig, PEECConfig
+from peecctl.core.learning.agents.replay import EpisodeSequences
 
 RATIOS = ("joint", "separate")
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -224,7 +224,7 @@ class MultiHeadPPO(RecurrentPPO):
     def decide(self, obs, uniforms: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(u = tanh(mean) (B,) float32, q (B,) int64) from the actor alone: the critic is not run
         and its memory does not advance. q is greedy, [logit > 0], or with ``uniforms`` sampled
-        (:func:`~peecctl.core.agents.ppo.query_decision`); the steering is the mean either way."""
+        (:func:`~peecctl.core.learning.agents.ppo.query_decision`); the steering is the mean either way."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)[None]
         logit, mean, policy_hidden = self.policy(x, self.hidden[0])
         self.hidden = (policy_hidden, self.hidden[1])

@@ -37,14 +37,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from peecctl.core.config import ACTIVATION_NAMES
-from peecctl.core.errors import UsageError
+from peecctl.core.foundation.config import ACTIVATION_NAMES
+from peecctl.core.foundation.errors import UsageError
 
 Hidden = tuple[torch.Tensor, torch.Tensor]
 
 MEMORIES = ("lstm", "none")
 #: The nonlinearity between a head's two linear layers (``ppo.activation`` picks the PPO learners'), one per
-#: name of :data:`peecctl.core.config.ACTIVATION_NAMES`, in its order.
+#: name of :data:`peecctl.core.foundation.config.ACTIVATION_NAMES`, in its order.
 ACTIVATIONS = dict(zip(ACTIVATION_NAMES, (nn.ReLU, nn.Tanh), strict=True))
 
 

@@ -57,7 +57,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from peecctl.core.agents.networks import (
+from peecctl.core.foundation.config import AgentConfig, GameConfig
+from peecctl.core.learning.agents.networks import (
     Hidden,
     SequenceNet,
     adam,
@@ -68,9 +69,8 @@ from peecctl.core.agents.networks import (
     reset_memory,
     select_lanes,
 )
-from peecctl.core.agents.replay import EpisodeSequences, split_into_sequences
-from peecctl.core.config import AgentConfig, GameConfig
-from peecctl.core.mediator import OpponentEstimate
+from peecctl.core.learning.agents.replay import EpisodeSequences, split_into_sequences
+from peecctl.core.simulation.mediator import OpponentEstimate
 
 #: The model's input per step, in this order.
 INPUT_FIELDS = (

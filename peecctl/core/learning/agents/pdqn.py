@@ -60,7 +60,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from peecctl.core.agents.networks import (
+from peecctl.core.foundation.config import AgentConfig, PEECConfig
+from peecctl.core.learning.agents.networks import (
     MemoryCore,
     SequenceNet,
     adam,
@@ -70,10 +71,9 @@ from peecctl.core.agents.networks import (
     random_discrete,
     reset_memory,
 )
-from peecctl.core.agents.player import LearningPlayer
-from peecctl.core.agents.ppo import masked_mean
-from peecctl.core.agents.replay import SequenceBatch, SequenceReplay
-from peecctl.core.config import AgentConfig, PEECConfig
+from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.agents.ppo import masked_mean
+from peecctl.core.learning.agents.replay import SequenceBatch, SequenceReplay
 
 NUM_ACTIONS = 2  # k = 0: no query, k = 1: query
 PARAM_DIM = 2    # one steering parameter per discrete action: (u_0, u_1)

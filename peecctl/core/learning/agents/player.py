@@ -1,6 +1,6 @@
 """What every learned player shares: the opponent model, acting memory, and the training hooks.
 
-A player is a :class:`peecctl.core.rollout.Player` (``begin``, ``reset_lanes``,
+A player is a :class:`peecctl.core.simulation.rollout.Player` (``begin``, ``reset_lanes``,
 ``estimate``, ``act``) that also learns: the co-training loop hands it every step's
 experience (:meth:`LearningPlayer.observe`) and the opponent's true position for its opponent
 model (:meth:`LearningPlayer.record_opponent`), then lets it run whatever updates are due
@@ -17,12 +17,12 @@ from contextlib import contextmanager
 import numpy as np
 import torch
 
-from peecctl.core.agents.opponent_model import OpponentModel
-from peecctl.core.agents.reference import reference_query, reference_steering
-from peecctl.core.agents.rules import observation_uniforms
-from peecctl.core.config import AgentConfig, PEECConfig
-from peecctl.core.features import observation_dim
-from peecctl.core.mediator import OpponentEstimate
+from peecctl.core.foundation.config import AgentConfig, PEECConfig
+from peecctl.core.learning.agents.opponent_model import OpponentModel
+from peecctl.core.simulation.features import observation_dim
+from peecctl.core.simulation.mediator import OpponentEstimate
+from peecctl.core.simulation.reference import reference_query, reference_steering
+from peecctl.core.simulation.rules import observation_uniforms
 
 PLAYERS = ("pursuer", "evader")
 

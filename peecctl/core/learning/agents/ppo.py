@@ -56,7 +56,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from peecctl.core.agents.networks import (
+from peecctl.core.foundation.config import AgentConfig
+from peecctl.core.foundation.threads import side_by_side
+from peecctl.core.learning.agents.networks import (
     Hidden,
     SequenceNet,
     adam,
@@ -68,9 +70,7 @@ from peecctl.core.agents.networks import (
     select_lanes,
     start_near_probability,
 )
-from peecctl.core.agents.replay import EpisodeSequences, split_into_sequences
-from peecctl.core.config import AgentConfig
-from peecctl.core.threads import side_by_side
+from peecctl.core.learning.agents.replay import EpisodeSequences, split_into_sequences
 
 
 def bernoulli_log_prob(logits: torch.Tensor, q: torch.Tensor) -> torch.Tensor:

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from peecctl.core.agents.networks import learner_seeds
-from peecctl.core.agents.player import LearningPlayer
-from peecctl.core.agents.ppo import RecurrentPPO
-from peecctl.core.agents.replay import SequenceReplay
-from peecctl.core.agents.td3 import RecurrentTD3
-from peecctl.core.config import PEECConfig
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.learning.agents.networks import learner_seeds
+from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.agents.ppo import RecurrentPPO
+from peecctl.core.learning.agents.replay import SequenceReplay
+from peecctl.core.learning.agents.td3 import RecurrentTD3
 
 
 class ShadowPlayer(LearningPlayer):

@@ -6,7 +6,7 @@ networks updated every ``policy_delay``-th critic update with Polyak rate ``tau`
 exploration noise ``exploration_noise``; the action a in [-1, 1] is the steering u / U.
 Each of actor, critic 1 and critic 2 (and their targets) has its own memory core
 (``agent.memory``: LSTM, or the feed-forward ablation). Recurrent replay: see
-:mod:`peecctl.core.agents.replay`.
+:mod:`peecctl.core.learning.agents.replay`.
 
 Public API (B lanes = parallel episodes, W = burn_in + sequence_length):
 
@@ -33,7 +33,8 @@ import copy
 import numpy as np
 import torch
 
-from peecctl.core.agents.networks import (
+from peecctl.core.foundation.config import AgentConfig
+from peecctl.core.learning.agents.networks import (
     QNet,
     SequenceNet,
     adam,
@@ -42,8 +43,7 @@ from peecctl.core.agents.networks import (
     learner_seeds,
     reset_memory,
 )
-from peecctl.core.agents.replay import SequenceBatch, SequenceReplay
-from peecctl.core.config import AgentConfig
+from peecctl.core.learning.agents.replay import SequenceBatch, SequenceReplay
 
 ACTION_DIM = 1
 

@@ -1,1 +1,0 @@
-"""Policies and learners: scripted players here; the learners (SHADOW, baselines) beside them."""

@@ -1,0 +1,1 @@
+"""The foundation: configuration, errors, seeds, serialization, threads; imports nothing else of peecctl."""

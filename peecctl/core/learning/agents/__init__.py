@@ -1,0 +1,1 @@
+"""The learners: networks and buffers, TD3, PPO, the opponent model, the players of SHADOW and the baselines."""
