@@ -48,7 +48,7 @@ def test_an_older_store_lists_and_shows_its_runs_as_it_did(cli, legacy_db):
         shown = _json(cli, "--db", str(legacy_db), "runs", "show", name)
         assert shown.pop("config_schema") is None  # stored before configs carried a schema
         assert shown == {**EXPECTED[f"show_{name}"], "artifacts": [
-            {**a, "file": a["file"].replace(str(DATA), str(legacy_db.parent))}
+            {**a, "file": str(legacy_db.parent / "artifacts" / a["path"])}  # the copy's files
             for a in EXPECTED[f"show_{name}"]["artifacts"]]}
 
 
