@@ -9,7 +9,7 @@ import typer
 from typer.core import TyperGroup
 
 from peecctl import __version__
-from peecctl.commands import ablate, config_cmd, eval_cmd, runs, sensitivity, simulate
+from peecctl.commands import ablate, config_cmd, eval_cmd, runs, sensitivity, simulate, transfer
 from peecctl.commands import crossplay as crossplay_cmd
 from peecctl.commands import db as db_cmd
 from peecctl.commands import panel as panel_cmd
@@ -78,6 +78,8 @@ app.command("crossplay")(crossplay_cmd.crossplay)
 app.command("panel")(panel_cmd.panel)
 app.add_typer(sensitivity.app, name="sensitivity")
 app.add_typer(ablate.app, name="ablate")
+app.command("export")(transfer.export)
+app.command("import")(transfer.import_)
 
 
 def main() -> None:

@@ -295,3 +295,12 @@ def test_ablate(store):
     assert {"P_win", "BIAC"} <= set(table.columns)
     assert_rows_in(table, data["jobs"])
     assert table.column("run") == [j["run"] for j in data["jobs"]]
+
+
+def test_import_table_is_its_json(store, tmp_path):
+    db, _, _ = store
+    bundle = tmp_path / "x.bundle.db"
+    invoke("--db", db, "export", "--experiment", "x", "--out", bundle)
+    (table,), data, _ = tables_and_json(tmp_path / "target.db", "import", bundle)
+    assert_rows_in(table, data)
+    assert [r["imported"] for r in data] == [False, False]  # the table's import came first: the second is a no-op

@@ -1,0 +1,68 @@
+"""``peecctl export`` and ``peecctl import``: runs moved between stores as one bundle file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from peecctl.commands._common import DbOption, JsonFlag, open_store, print_json, render
+from peecctl.core.experiments.runs import select_runs
+from peecctl.core.foundation.errors import UsageError
+from peecctl.core.store.bundle import export_bundle, import_bundle
+from peecctl.core.store.engine import display_url
+
+
+def export(
+    ctx: typer.Context,
+    runs: Annotated[list[str] | None, typer.Argument(metavar="RUNS...", help="Runs: ids, unique id prefixes or names.")] = None,
+    experiment: Annotated[str | None, typer.Option("--experiment", help="Every run of this experiment.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE", help="The bundle to write (replaced if it exists).")] = None,
+    with_checkpoints: Annotated[bool, typer.Option("--with-checkpoints", help="Put the runs' checkpoint files in the bundle too (verified by sha256).")] = False,
+    db: DbOption = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Write runs into one bundle file that `peecctl import` merges into another store.
+
+    The bundle holds the runs' records, configs, curves, every stored episode set (held-out,
+    panel, cross-play, sensitivity) and artifact rows; with --with-checkpoints the checkpoint
+    files too. The same runs export to the same bytes.
+    """
+    if out is None:
+        raise UsageError("say where the bundle goes: --out FILE (e.g. --out runs.bundle.db)")
+    if not runs and experiment is None:
+        raise UsageError("say which runs to export: RUN [RUN ...] or --experiment NAME")
+    if runs and experiment is not None:
+        raise UsageError("give runs or --experiment, not both")
+    store = open_store(ctx, db)
+    run_ids = select_runs(store, experiment=experiment, runs=runs) if experiment is not None else \
+        select_runs(store, runs=list(runs))
+    written = export_bundle(store, run_ids, out, with_checkpoints=with_checkpoints)
+    if as_json:
+        print_json(written)
+    else:
+        typer.echo(f"wrote {len(written['runs'])} run(s) to {written['file']} ({written['bytes']:,} bytes, "
+                   f"{written['checkpoints']} checkpoint file(s))")
+
+
+def import_(
+    ctx: typer.Context,
+    bundle: Annotated[Path, typer.Argument(metavar="FILE", help="A bundle written by `peecctl export` (or any runs.db).")],
+    db: DbOption = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Merge a bundle's runs into the store, in one transaction.
+
+    Run ids are kept. A run already there with the same content is left as it is, so importing
+    a bundle twice changes nothing; a run whose id is there with other content is refused, and
+    nothing is written. A bundle of an older schema is migrated (on a copy) first.
+    """
+    store = open_store(ctx, db, create=True)
+    rows = import_bundle(store, bundle)
+    if as_json:
+        print_json(rows)
+        return
+    render(rows, as_json=False, title=f"{bundle} into {display_url(store.url)}", whole=("id",))
+    new = sum(r["imported"] for r in rows)
+    typer.echo(f"imported {new} run(s); {len(rows) - new} already there, the same", err=True)
