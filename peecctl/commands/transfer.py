@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 from pathlib import Path
 from typing import Annotated
 
@@ -14,23 +15,42 @@ from peecctl.core.store.bundle import export_bundle, import_bundle
 from peecctl.core.store.engine import display_url
 
 
+class ExportFormat(str, enum.Enum):
+    bundle = "bundle"
+    tensorboard = "tensorboard"
+    mlflow = "mlflow"
+
+
 def export(
     ctx: typer.Context,
     runs: Annotated[list[str] | None, typer.Argument(metavar="RUNS...", help="Runs: ids, unique id prefixes or names.")] = None,
     experiment: Annotated[str | None, typer.Option("--experiment", help="Every run of this experiment.")] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE", help="The bundle to write (replaced if it exists).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE|DIR", help="The bundle to write (replaced if it exists); with --format tensorboard, the folder of event files.")] = None,
     with_checkpoints: Annotated[bool, typer.Option("--with-checkpoints", help="Put the runs' checkpoint files in the bundle too (verified by sha256).")] = False,
+    fmt: Annotated[ExportFormat, typer.Option("--format", help="bundle (for peecctl import), tensorboard (event files) or mlflow (a tracking store).")] = ExportFormat.bundle,
+    tracking_uri: Annotated[str | None, typer.Option("--tracking-uri", metavar="URI", help="--format mlflow: the MLflow tracking store, a database URI such as sqlite:///mlflow.db.")] = None,
     db: DbOption = None,
     as_json: JsonFlag = False,
 ) -> None:
-    """Write runs into one bundle file that `peecctl import` merges into another store.
+    """Write runs into one bundle file that `peecctl import` merges into another store, or into
+    TensorBoard event files or an MLflow tracking store.
 
     The bundle holds the runs' records, configs, curves, every stored episode set (held-out,
     panel, cross-play, sensitivity) and artifact rows; with --with-checkpoints the checkpoint
     files too. The same runs export to the same bytes.
     """
-    if out is None:
-        raise UsageError("say where the bundle goes: --out FILE (e.g. --out runs.bundle.db)")
+    if fmt is ExportFormat.mlflow:
+        if tracking_uri is None:
+            raise UsageError("--format mlflow needs --tracking-uri URI (e.g. sqlite:///mlflow.db)")
+        if out is not None:
+            raise UsageError("--format mlflow writes to --tracking-uri: drop --out")
+    elif tracking_uri is not None:
+        raise UsageError("--tracking-uri is for --format mlflow")
+    elif out is None:
+        raise UsageError("say where the bundle goes: --out FILE (e.g. --out runs.bundle.db)"
+                         if fmt is ExportFormat.bundle else "say where the event files go: --out DIR")
+    if with_checkpoints and fmt is not ExportFormat.bundle:
+        raise UsageError("--with-checkpoints is for bundles: drop it or --format")
     if not runs and experiment is None:
         raise UsageError("say which runs to export: RUN [RUN ...] or --experiment NAME")
     if runs and experiment is not None:
@@ -38,6 +58,17 @@ def export(
     store = open_store(ctx, db)
     run_ids = select_runs(store, experiment=experiment, runs=runs) if experiment is not None else \
         select_runs(store, runs=list(runs))
+    if fmt is not ExportFormat.bundle:
+        # lazy: the trackers' packages and matplotlib load only for these formats
+        from peecctl.core.report.trackers import export_mlflow, export_tensorboard
+
+        rows = (export_tensorboard(store, run_ids, out) if fmt is ExportFormat.tensorboard
+                else export_mlflow(store, run_ids, tracking_uri))
+        if as_json:
+            print_json(rows)
+        else:
+            render(rows, as_json=False, title=f"{fmt.value}: {out or tracking_uri}", whole=("run",))
+        return
     written = export_bundle(store, run_ids, out, with_checkpoints=with_checkpoints)
     if as_json:
         print_json(written)
