@@ -4,6 +4,7 @@ and read back the same, byte for byte."""
 import json
 import shutil
 import sqlite3
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -65,10 +66,11 @@ def _views(cli, db) -> dict:
         views[f"episodes {run}"] = json.loads(_ok(cli(*_at(db), "runs", "episodes", run, "--format", "json")).stdout)
         views[f"curve {run}"] = json.loads(_ok(cli(*_at(db), "runs", "curve", run, "--format", "json")).stdout)
     views["panel"] = cli.json(*_at(db), "panel", "first", "--episodes", "6", "--ks", "40")
-    views["report"] = cli.json(*_at(db), "report", "--experiment", "moved")
+    with tempfile.TemporaryDirectory() as out:
+        views["report"] = cli.json(*_at(db), "report", "--experiment", "moved", "--out", Path(out) / "report.md")
     views["report"]["panel"].pop("hint")  # a command with this store's --db in it
-    # where the store and its files are: the rest is the same in every store
-    return json.loads(json.dumps(views).replace(artifacts, "ARTIFACTS").replace(str(db), "DB"))
+    # where the store, its files and the report are: the rest is the same in every store
+    return json.loads(json.dumps(views).replace(artifacts, "ARTIFACTS").replace(str(db), "DB").replace(out, "OUT"))
 
 
 def test_the_same_runs_export_to_the_same_bytes(cli, source, tmp_path):

@@ -69,7 +69,8 @@ def _episode(row) -> int:
 def export_tensorboard(store, run_ids: Sequence[str], out: str | os.PathLike) -> list[dict]:
     """Event files of the runs under ``out`` (one folder a run); what was written per run."""
     try:
-        from torch.utils.tensorboard import SummaryWriter  # lazy: tensorboard is an optional extra
+        # lazy: tensorboard is an optional extra (peecctl[tensorboard])
+        from torch.utils.tensorboard import SummaryWriter
         from torch.utils.tensorboard.summary import hparams
     except ImportError:
         raise UsageError("--format tensorboard needs TensorBoard: pip install 'peecctl[tensorboard]'") from None
@@ -113,7 +114,8 @@ def export_mlflow(store, run_ids: Sequence[str], tracking_uri: str) -> list[dict
         raise UsageError(f"--tracking-uri {tracking_uri!r}: give a database URI such as sqlite:///mlflow.db "
                          "(MLflow's file store is deprecated)")
     try:
-        from mlflow.entities import Metric, Param, RunTag  # lazy: mlflow is an optional extra
+        # lazy: mlflow is an optional extra (peecctl[mlflow])
+        from mlflow.entities import Metric, Param, RunTag
         from mlflow.tracking import MlflowClient
     except ImportError:
         raise UsageError("--format mlflow needs MLflow: pip install 'peecctl[mlflow]'") from None
