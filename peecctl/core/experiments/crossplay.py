@@ -15,7 +15,7 @@ The flow (``peecctl crossplay`` is a thin skin over it)::
     played = collect_crossplay(store, infos, episodes=500, eval_seed=20240601)
     result = analyze_crossplay(played)
     files = write_crossplay_report(result, "crossplay.md")   # peecctl.core.report.crossplay_page
-    data = crossplay_json(result, files)
+    data = crossplay_json(result, files)                     # the same module
 
 A mixed pair is built as evaluation builds a run's players (:func:`load_players`): the
 pursuer from the pursuer run's config (its method, network sizes) and policy checkpoint, the

@@ -21,8 +21,8 @@ The flow (``peecctl panel`` is a thin skin over it)::
     runs = crossplay_runs(store, run_ids, checkpoint="latest")
     panel = collect_panel(store, runs, ks=(0, 10, 20, 40, 100), episodes=500, eval_seed=20240601)
     result = analyze_panel(panel)
-    files = write_panel_report(result, "panel.md")
-    data = panel_json(result, files)
+    files = write_panel_report(result, "panel.md")       # peecctl.core.report.panel_page
+    data = panel_json(result, files)                      # the same module
 
 Storage: a cell with a learned player is an evaluation set of that player's run, reused by a
 later call (``force`` plays it again and replaces it). The run's own pursuer against its own

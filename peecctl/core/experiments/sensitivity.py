@@ -2,7 +2,7 @@
 
 Two analyses, both on held-out episodes (``peecctl.core.experiments.evaluation``), both without CLI:
 
-* **Parameter sweeps** (:func:`collect_sweep`, :func:`analyze_sweep`, :func:`write_sweep_report`):
+* **Parameter sweeps** (:func:`collect_sweep`, :func:`analyze_sweep`; the page: ``peecctl.core.report.sensitivity_page.write_sweep_report``):
   each run is evaluated with a game parameter (``game.shooting_radius`` r_sh or
   ``game.speed_ratio`` rho) pinned at each of several values. The records of each value are
   stored under the evaluation set id that :func:`peecctl.core.experiments.evaluation.evaluate` returns
@@ -12,7 +12,7 @@ Two analyses, both on held-out episodes (``peecctl.core.experiments.evaluation``
   Benjamini-Hochberg across the models, one family per metric); BIAC, a ratio of means with
   no per-episode value, is computed per value and its per-value values are regressed on the
   values (same OLS, same FDR across models).
-* **Uncertainty** (:func:`uncertainty_analysis`, :func:`write_uncertainty_report`): the sigma
+* **Uncertainty** (:func:`uncertainty_analysis`; the page: ``write_uncertainty_report``): the sigma
   the pursuer's opponent model reports, over the ``window`` steps before each query versus
   before control steps, its trend over those steps, and the regression of the opponent
   model's prediction error on sigma and on t - t0.
