@@ -17,12 +17,12 @@ episodes (default: the config's ``training.episodes``):
   the validations of the full run;
 - the rest in proportion to the validations (each writes two checkpoints).
 
-Episodes are longest while the players are untrained (timeouts), so the projection is an upper
-bound: 53 min for the default recipe from 1,000 episodes on the AVX-512 bf16 EPYC on
-2026-12-21, where whole runs took 25-37 min. It is a yardstick for judging a change in minutes
-(before and after, back to back, on one machine), with the unit costs it prints beside it
-(acting and learning per 1,000 transitions, seconds per validation); the full run's own
-``time/*`` rows are the measurement.
+Episode lengths change as the players learn, so the projection is a yardstick, not a forecast:
+on the AVX-512 bf16 EPYC on 2026-12-21 it projected 53 min from 1,000 default episodes, and the
+whole run on the same host took 55 min 17 s (acting 685 s, learning 1,480 s, validation 817 s).
+Judge a change with it in minutes (before and after, back to back, on one machine), with the unit
+costs it prints beside it (acting and learning per 1,000 transitions, seconds per validation);
+the full run's own ``time/*`` rows are the measurement.
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def main() -> None:
     for name in (*PARTS, "rest"):
         print(f"{name:<12} {measured[name]:>11.1f} {100 * measured[name] / wall:>5.1f}%   "
               f"{projected[name]:>22.0f} s {100 * projected[name] / total:>5.1f}%")
-    print(f"{'total':<12} {wall:>11.1f} {100.0:>5.1f}%   {total:>22.0f} s = {total / 60:.1f} min (an upper bound)")
+    print(f"{'total':<12} {wall:>11.1f} {100.0:>5.1f}%   {total:>22.0f} s = {total / 60:.1f} min")
     unit = result["per_1000_transitions_s"]
     print(f"per 1,000 transitions ({trainer.transitions:,} in all): acting {unit['acting']:.3f} s, experience "
           f"{unit['experience']:.3f} s, learning {unit['learning']:.3f} s; {result['per_validation_s']:.2f} s per "
