@@ -126,9 +126,9 @@ def export_mlflow(store, run_ids: Sequence[str], tracking_uri: str) -> list[dict
         experiment = client.get_experiment_by_name(record["experiment"])
         if experiment is None:
             location = None
-            path = tracking_uri.removeprefix("sqlite:///")
             if tracking_uri.startswith("sqlite:///"):  # artifacts beside the database, not in the working folder
-                location = Path(path).expanduser().absolute().parent.joinpath("mlflow-artifacts").as_uri()
+                database = Path(tracking_uri.removeprefix("sqlite:///")).expanduser().absolute()
+                location = database.parent.joinpath("mlflow-artifacts").as_uri()
             experiment_id = client.create_experiment(record["experiment"], artifact_location=location)
         else:
             experiment_id = experiment.experiment_id
