@@ -24,14 +24,16 @@ assigned at each episode start from the lane's index, so the assignment is deter
   checkpoints (exactly what the run stores as its "checkpoint" artifacts), one per role
   at a time, redrawn after every validation.
 
-:class:`LaneMix` is the rollout Player that plays one role: the learner on every lane (its
-memory advances on all of them), the other opponents on theirs; the actions and opponent
+:class:`LaneMix` is the rollout Player that plays one role: the learner on its own lanes (its
+networks run on those only: ``LearningPlayer.on_lanes``; its memory of the others stands still
+until an episode start resets it), the other opponents on theirs; the actions and opponent
 estimates of each lane are its player's. Lanes in which a learner does not play are invalid
 for its replay, rollout and opponent model.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 
 import numpy as np
@@ -103,6 +105,7 @@ class LaneMix:
         self._lanes = [(lanes, player) for mode, players in self.others.items()
                        for lanes, player in zip(shares(modes == mode, len(players)), players, strict=True)
                        if lanes.any()]
+        self._own = np.flatnonzero(~np.isin(modes, list(self.others)))  # the lanes the learner plays
 
     def _players(self):
         return [self.learner, *(player for players in self.others.values() for player in players)]
@@ -119,26 +122,36 @@ class LaneMix:
         raise NotImplementedError("a training LaneMix keeps every lane")
 
     def estimate(self, inputs: dict) -> OpponentEstimate | None:
-        own = self.learner.estimate(inputs)
+        with _on_lanes(self.learner, self._own):
+            own = self.learner.estimate(inputs)
         if not self._lanes:
             return own
         fallback = OpponentEstimate(inputs["last_observed"][:, :2], np.zeros(len(self.modes)))  # no opponent model
         own = own or fallback
         position, sigma = np.array(own.position, dtype=float), np.array(own.sigma, dtype=float)
         for lanes, player in self._lanes:
-            theirs = player.estimate(inputs) or fallback
+            with _on_lanes(player, np.flatnonzero(lanes)):
+                theirs = player.estimate(inputs) or fallback
             position[lanes], sigma[lanes] = np.asarray(theirs.position)[lanes], np.asarray(theirs.sigma)[lanes]
         return OpponentEstimate(position, sigma)
 
     def act(self, obs: np.ndarray, deterministic: bool):
-        out = self.learner.act(obs, deterministic)
+        with _on_lanes(self.learner, self._own):
+            out = self.learner.act(obs, deterministic)
         for lanes, player in self._lanes:
-            theirs = player.act(obs, True)
+            with _on_lanes(player, np.flatnonzero(lanes)):
+                theirs = player.act(obs, True)
             if self.role == "pursuer":
                 out = (np.where(lanes, theirs[0], out[0]), np.where(lanes, theirs[1], out[1]).astype(np.int64))
             else:
                 out = np.where(lanes, theirs, out).astype(np.float32)
         return out
+
+
+def _on_lanes(player, lanes: np.ndarray):
+    """A learned player (the learner, a past checkpoint) computes the lanes ``lanes`` (indices) only;
+    any other player (scripted) computes every lane."""
+    return player.on_lanes(lanes) if hasattr(player, "on_lanes") else contextlib.nullcontext()
 
 
 class Opponents:

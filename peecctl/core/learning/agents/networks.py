@@ -20,6 +20,7 @@ Public API:
   episode_starts=None) -> (out, hidden)``, ``initial_state(batch, device) -> hidden``.
 - :func:`reset_lanes` ``(hidden, mask (B,) bool) -> hidden``: zero the lanes that start anew.
 - :func:`select_lanes` ``(hidden, index) -> hidden``: the state of some lanes.
+- :func:`step_on_lanes` ``(net, x, hidden, lanes) -> (out, hidden)``: a net's step on some lanes only.
 - :class:`SequenceNet` ``(in_dim, hidden_dim, out_dim, memory, activation="relu")``: memory ->
   Linear+ReLU (or tanh) -> Linear; the TD3 actor, the PPO policy and value, and the opponent model.
 - :class:`QNet` ``(obs_dim, action_dim, hidden_dim, memory)``: a TD3 critic whose memory reads
@@ -39,6 +40,7 @@ from torch import nn
 
 from peecctl.core.foundation.config import ACTIVATION_NAMES
 from peecctl.core.foundation.errors import UsageError
+from peecctl.core.simulation.rollout import COMPACT_MIN_LANES
 
 Hidden = tuple[torch.Tensor, torch.Tensor]
 
@@ -66,12 +68,42 @@ def reset_memory(hidden: Hidden, mask, fresh, device) -> Hidden:
         if not bool(mask.all()):
             raise ValueError(f"reset_hidden got {mask.shape[0]} lanes, the memory holds {lanes}")
         return fresh(mask.shape[0])
+    if not bool(mask.any()):  # most steps: nothing starts, the memory stays as it is (bit for bit the same)
+        return hidden
     return reset_lanes(hidden, mask)
 
 
 def select_lanes(hidden: Hidden, index) -> Hidden:
     """The state of the lanes ``index`` (an index or bool mask over B)."""
     return hidden[0][:, index], hidden[1][:, index]
+
+
+def step_on_lanes(net: SequenceNet, x: torch.Tensor, hidden: Hidden, lanes) -> tuple[torch.Tensor, Hidden]:
+    """``net(x, hidden)`` with the memory computed on the lanes ``lanes`` only (indices into B; None:
+    every lane), the net's costly part: the head runs on every lane, its input zero on the others.
+
+    ``x`` (T, B, in_dim). Returns ``out`` (T, B, out_dim), a placeholder in the other lanes (the
+    head of a zero memory), and the state in which only ``lanes`` advanced. Each computed lane's
+    numbers are those of the whole batch: the memory runs on at least ``COMPACT_MIN_LANES`` lanes
+    (other lanes fill it up, their results dropped), the batch size down to which a row of the
+    LSTM's products does not depend on the others (evaluation's compaction rests on it too); the
+    head stays on the whole batch because a product with one output column (a steering, a logit,
+    a value) rounds a row by its place in the batch (tests/test_lanes.py). Training acts this way
+    where another player takes a learner's lanes (``training.opponents``).
+    """
+    batch = x.shape[1]
+    if lanes is None or len(lanes) == batch:
+        return net(x, hidden)
+    lanes = np.asarray(lanes, np.int64)
+    filler = np.setdiff1d(np.arange(batch), lanes)[: max(0, COMPACT_MIN_LANES - len(lanes))]
+    computed = np.union1d(lanes, filler)  # sorted
+    index = torch.as_tensor(computed, device=x.device)
+    features, new = net.memory(x[:, index], select_lanes(hidden, index))
+    mine = torch.as_tensor(np.searchsorted(computed, lanes), device=x.device)  # where ``lanes`` sit in ``computed``
+    target = torch.as_tensor(lanes, device=x.device)
+    full = features.new_zeros((features.shape[0], batch, features.shape[2]))
+    full[:, target] = features[:, mine]
+    return net.head(full), tuple(h.index_copy(1, target, n[:, mine]) for h, n in zip(hidden, new, strict=True))
 
 
 class MemoryCore(nn.Module):

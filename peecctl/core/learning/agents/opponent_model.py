@@ -68,6 +68,7 @@ from peecctl.core.learning.agents.networks import (
     reset_lanes,
     reset_memory,
     select_lanes,
+    step_on_lanes,
 )
 from peecctl.core.learning.agents.replay import EpisodeSequences, split_into_sequences
 from peecctl.core.simulation.mediator import OpponentEstimate
@@ -186,29 +187,30 @@ class OpponentModel:
         self.buffer.initial_hidden = state["initial_hidden"]
 
     @torch.no_grad()
-    def predict(self, inputs: dict, episode_starts=None) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, inputs: dict, episode_starts=None, lanes=None) -> tuple[np.ndarray, np.ndarray]:
         """Estimated opponent position (B, 2) and sigma (B,), in metres; the memory advances.
 
         ``episode_starts`` (B,) bool: lanes whose episode began since the last call; their
-        memory is reset first (and the reset recorded with the step).
+        memory is reset first (and the reset recorded with the step). ``lanes`` (indices): the
+        network runs on those lanes only (:func:`step_on_lanes`); the others' estimates are
+        placeholders (the last observed position, the sigma of a zero output).
         """
         features = self.features(inputs)
-        lanes = len(features)
-        starts = np.zeros(lanes, bool) if episode_starts is None else np.asarray(episode_starts, bool)
+        starts = np.zeros(len(features), bool) if episode_starts is None else np.asarray(episode_starts, bool)
         self.reset_hidden(starts)  # hidden-state reset at episode starts, recorded for the update
         if self.buffer.step == 0:
             self.buffer.initial_hidden = tuple(h.clone() for h in self.hidden)
         last_xy = np.asarray(inputs["last_observed"], np.float32)[:, :2]
         self._pending = (features, last_xy, starts)
         x = torch.as_tensor(features, device=self.device)[None]
-        raw, self.hidden = self.net(x, self.hidden)
+        raw, self.hidden = step_on_lanes(self.net, x, self.hidden, lanes)
         position, sigma = self._decode(raw[0].float(), torch.as_tensor(last_xy, device=self.device))
         width = self.game.width
         return (position.float() * width).cpu().numpy().astype(np.float64), (sigma.float() * width).cpu().numpy().astype(np.float64)
 
-    def estimate(self, inputs: dict, episode_starts=None) -> OpponentEstimate:
+    def estimate(self, inputs: dict, episode_starts=None, lanes=None) -> OpponentEstimate:
         """:meth:`predict` as an :class:`OpponentEstimate` for ``Mediator.observations``."""
-        position, sigma = self.predict(inputs, episode_starts)
+        position, sigma = self.predict(inputs, episode_starts, lanes)
         return OpponentEstimate(position=position, sigma=sigma)
 
     def record(self, true_position, observed, valid=None) -> None:

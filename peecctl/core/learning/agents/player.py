@@ -61,6 +61,7 @@ class LearningPlayer:
         # the reference query rule, what ppo.imitation pulls a query policy (SHADOW's, MultiHead PPO's) towards
         self.reference_query = reference_query(self.agent.ppo.imitation_period, config.game)
         self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
+        self.acting_lanes: np.ndarray | None = None  # set by on_lanes: the only lanes act and estimate compute
         self.transitions = 0  # valid transitions observed so far (all lanes)
         self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates
 
@@ -93,12 +94,24 @@ class LearningPlayer:
     def estimate(self, inputs: dict) -> OpponentEstimate | None:
         if self.opponent_model is None:
             return None
-        estimate = self.opponent_model.estimate(inputs, episode_starts=self.starts)
+        estimate = self.opponent_model.estimate(inputs, episode_starts=self.starts, lanes=self.acting_lanes)
         self.starts = np.zeros_like(self.starts)
         return estimate
 
     def act(self, obs: np.ndarray, deterministic: bool):
         raise NotImplementedError
+
+    @contextmanager
+    def on_lanes(self, lanes: np.ndarray):
+        """Inside the block ``act`` and ``estimate`` run the networks on the lanes ``lanes``
+        (indices) only, where a player computes per lane (SHADOW's modules, every opponent model):
+        the other lanes get placeholders and their memory does not advance. :class:`LaneMix` uses
+        it for the lanes another player takes; the numbers of the computed lanes are unchanged."""
+        saved, self.acting_lanes = self.acting_lanes, np.asarray(lanes, dtype=np.int64)
+        try:
+            yield self
+        finally:
+            self.acting_lanes = saved
 
     def warmup_steering(self, obs: np.ndarray) -> np.ndarray | None:
         """The steering (B,) a reference warm-up follows (before its noise), or None: uniform warm-up."""

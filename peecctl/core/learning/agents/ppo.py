@@ -69,6 +69,7 @@ from peecctl.core.learning.agents.networks import (
     reset_memory,
     select_lanes,
     start_near_probability,
+    step_on_lanes,
 )
 from peecctl.core.learning.agents.replay import EpisodeSequences, split_into_sequences
 
@@ -246,11 +247,14 @@ class RecurrentPPO:
         self.rng.bit_generator.state = state["rng"]
 
     @torch.no_grad()
-    def act(self, obs, deterministic: bool = False):
-        """q (B,) int64, its log-probability (B,) and V(obs) (B,) for observations (B, obs_dim)."""
+    def act(self, obs, deterministic: bool = False, lanes=None):
+        """q (B,) int64, its log-probability (B,) and V(obs) (B,) for observations (B, obs_dim).
+
+        ``lanes`` (indices): the networks run on those lanes only (:func:`step_on_lanes`); the
+        others get placeholders (logit 0, value 0) and the sampling uniforms are drawn for every lane."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)[None]
-        logits, policy_hidden = self.policy(x, self.hidden[0])
-        value, value_hidden = self.value_net(x, self.hidden[1])
+        logits, policy_hidden = step_on_lanes(self.policy, x, self.hidden[0], lanes)
+        value, value_hidden = step_on_lanes(self.value_net, x, self.hidden[1], lanes)
         self.hidden = (policy_hidden, value_hidden)
         logits = logits[0, :, 0]
         if deterministic:
@@ -262,11 +266,11 @@ class RecurrentPPO:
         return q.cpu().numpy().astype(np.int64), logp.float().cpu().numpy(), value[0, :, 0].float().cpu().numpy()
 
     @torch.no_grad()
-    def decide(self, obs, uniforms: np.ndarray | None = None) -> np.ndarray:
+    def decide(self, obs, uniforms: np.ndarray | None = None, lanes=None) -> np.ndarray:
         """The query (B,) int64 from the policy alone, for evaluation (:func:`query_decision`):
-        the value net is not run and its memory does not advance."""
+        the value net is not run and its memory does not advance. ``lanes``: as in :meth:`act`."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)[None]
-        logits, policy_hidden = self.policy(x, self.hidden[0])
+        logits, policy_hidden = step_on_lanes(self.policy, x, self.hidden[0], lanes)
         self.hidden = (policy_hidden, self.hidden[1])
         return query_decision(logits[0, :, 0], uniforms)
 

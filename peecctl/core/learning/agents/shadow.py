@@ -64,14 +64,15 @@ class ShadowPlayer(LearningPlayer):
     def act(self, obs: np.ndarray, deterministic: bool):
         explore = self.explore and not deterministic
         warm = explore and self.warming_up
-        steer = self.navigation.act(obs, explore=explore, uniform=warm, guide=self.warmup_steering(obs) if warm else None)
+        steer = self.navigation.act(obs, explore=explore, uniform=warm, guide=self.warmup_steering(obs) if warm else None,
+                                    lanes=self.acting_lanes)
         if self.role == "evader":
             return steer
         if self.query is None:
             return steer, np.asarray(self.query_rule(obs), dtype=np.int64)
         if not explore:  # validation and evaluation: the policy alone, no value net
-            return steer, self.query.decide(obs, self.query_uniforms(obs))
-        query, logp, value = self.query.act(obs, deterministic=False)
+            return steer, self.query.decide(obs, self.query_uniforms(obs), lanes=self.acting_lanes)
+        query, logp, value = self.query.act(obs, deterministic=False, lanes=self.acting_lanes)
         self._last_query = (query, logp, value)
         return steer, query
 

@@ -13,7 +13,7 @@ Public API (B lanes = parallel episodes, W = burn_in + sequence_length):
 | call | shapes |
 |---|---|
 | ``RecurrentTD3(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1, reference=None)`` | reference: obs (N, obs_dim) -> steering (N,), the target of ``td3.imitation`` |
-| ``act(obs, explore=True, uniform=False, guide=None) -> np.ndarray`` | obs (B, obs_dim) -> action (B,) in [-1, 1] |
+| ``act(obs, explore=True, uniform=False, guide=None, lanes=None) -> np.ndarray`` | obs (B, obs_dim) -> action (B,) in [-1, 1]; ``lanes``: computed on those only |
 | ``reset_hidden(mask)`` | mask (B,) bool: lanes that start a new episode before the next ``act`` (all True with another B: a fresh memory of B lanes) |
 | ``sample(replay) -> SequenceBatch`` | batch_size sequences of W steps, with this learner's rng |
 | ``update(batch) -> dict`` | critic_loss, target_mean; actor_loss on every policy_delay-th call |
@@ -42,6 +42,7 @@ from peecctl.core.learning.agents.networks import (
     build_seeded,
     learner_seeds,
     reset_memory,
+    step_on_lanes,
 )
 from peecctl.core.learning.agents.replay import SequenceBatch, SequenceReplay
 
@@ -120,13 +121,15 @@ class RecurrentTD3:
         self.rng.bit_generator.state = state["rng"]
 
     @torch.no_grad()
-    def act(self, obs, explore: bool = True, uniform: bool = False, guide=None) -> np.ndarray:
+    def act(self, obs, explore: bool = True, uniform: bool = False, guide=None, lanes=None) -> np.ndarray:
         """Steering a (B,) in [-1, 1] for the observations (B, obs_dim) of B running episodes.
 
         ``uniform`` (the warm-up): U(-1, 1), or with ``guide`` (B,) the guide plus Gaussian
-        ``td3.warmup_noise`` (a reference warm-up, ``td3.warmup = reference``)."""
+        ``td3.warmup_noise`` (a reference warm-up, ``td3.warmup = reference``). ``lanes``
+        (indices): the actor runs on those lanes only (:func:`step_on_lanes`); the others get
+        placeholder actions and the noise is drawn for every lane as without ``lanes``."""
         obs = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
-        out, self.hidden = self.actor(obs[None], self.hidden)
+        out, self.hidden = step_on_lanes(self.actor, obs[None], self.hidden, lanes)
         action = torch.tanh(out[0, :, 0].float()).cpu().numpy()
         if uniform and guide is not None:
             noise = self.rng.normal(0.0, self.cfg.warmup_noise, size=action.shape)
