@@ -29,7 +29,8 @@ def test_defaults_are_specs_values():
     assert (p.td3.tau, p.td3.policy_noise, p.td3.noise_clip, p.td3.policy_delay, p.td3.exploration_noise) == (
         0.005, 0.2, 0.5, 5, 0.1)
     assert (p.ppo.clip, p.ppo.gae_lambda) == (0.2, 0.95)
-    assert (c.training.episodes, c.training.validate_every, c.training.validation_episodes) == (20_000, 250, 50)
+    assert (c.training.episodes, c.training.validation_episodes) == (20_000, 50)
+    assert c.training.validate_every == 500  # SPEC's 250 in --profile paper (test below), half the validations' time
     assert c.evaluation.episodes == 500
 
 

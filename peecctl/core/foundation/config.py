@@ -381,7 +381,10 @@ class TrainingConfig:
 
     episodes: int = _field(20_000, "training episodes", ge=1)
     seed: int = _field(0, "seed of the training episodes and of every learner", ge=0)
-    validate_every: int = _field(250, "validation every this many training episodes", ge=1)
+    validate_every: int = _field(
+        500, "validation (and a policy checkpoint) every this many training episodes; SPEC's 250 in --profile paper and "
+             "--profile quick (a 20,000-episode run validated every 250 spends a quarter of its time there: "
+             "docs/performance.md)", ge=1)
     validation_episodes: int = _field(50, "episodes of one validation (fixed seeds, deterministic policies)", ge=1)
     parallel_episodes: int = _field(256, "training episodes played at once (lanes of the batched game); the TD3 and PPO schedules in docs/learners.md assume 256", ge=1)
     max_loss: float = _field(1e6, "a loss above this (or NaN) stops the run as FAILED, naming the network", gt=0)
