@@ -109,7 +109,7 @@ def test_the_quick_profile_is_the_default_recipe_at_small_sizes_with_its_measure
 
     quick, defaults = flatten(load_config(profile_file("quick"))), flatten(load_config(None))
     changed = {key: quick[key] for key in quick if quick[key] != defaults[key]}
-    sizes = {"training.episodes": 1000, "training.parallel_episodes": 64,
+    sizes = {"training.episodes": 1000, "training.parallel_episodes": 64, "training.validate_every": 250,
              "agents.pursuer.hidden_dim": 64, "agents.evader.hidden_dim": 64,
              "agents.pursuer.td3.warmup_steps": 20000, "agents.evader.td3.warmup_steps": 20000,
              "agents.pursuer.td3.update_every": 64, "agents.evader.td3.update_every": 64,
