@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from peecctl.core.learning.agents.networks import SequenceNet, step_on_lanes
+from peecctl.core.learning.agents.networks import LaneSubset, SequenceNet, step_on_lanes
 from peecctl.core.learning.agents.player import LearningPlayer
 from peecctl.core.learning.training import CoTraining, MemorySink
 from tests.training_checks import comparable
@@ -27,19 +27,19 @@ def test_a_step_on_some_lanes_gives_those_lanes_the_whole_batchs_numbers_and_lea
     x = torch.randn(1, 64, 12)
     hidden = tuple(torch.randn(1, 64, width) for _ in range(2))
     whole, whole_hidden = net(x, hidden)
-    placeholder = net.head(torch.zeros(16))  # the head of a zero memory
+    placeholder = net.head[-1].bias  # the last layer's bias
     for count in (1, 3, 7, 31, 33, 35, 63):  # fewer lanes than COMPACT_MIN_LANES, and more; odd counts
         lanes = np.sort(np.random.default_rng(count).choice(64, count, replace=False))
         others = np.setdiff1d(np.arange(64), lanes)
-        out, new_hidden = step_on_lanes(net, x, hidden, lanes)
+        out, new_hidden = step_on_lanes(net, x, hidden, LaneSubset.of(lanes, 64))
         assert torch.equal(out[:, lanes], whole[:, lanes]), count
-        assert torch.allclose(out[:, others], placeholder.expand(1, len(others), out_dim), atol=1e-6), count
+        assert torch.equal(out[:, others], placeholder.expand(1, len(others), out_dim)), count
         for h, h_whole, h_before in zip(new_hidden, whole_hidden, hidden, strict=True):
             assert torch.equal(h[:, lanes], h_whole[:, lanes]) and torch.equal(h[:, others], h_before[:, others])
     # no lane: nothing advances; every lane: the net itself
-    out, same = step_on_lanes(net, x, hidden, np.array([], dtype=np.int64))
+    out, same = step_on_lanes(net, x, hidden, LaneSubset.of([], 64))
     assert all(torch.equal(a, b) for a, b in zip(same, hidden, strict=True))
-    assert torch.equal(step_on_lanes(net, x, hidden, np.arange(64))[0], whole)
+    assert LaneSubset.of(np.arange(64), 64) is None and torch.equal(step_on_lanes(net, x, hidden, None)[0], whole)
 
 
 def _run(config, steps: int, every_lane: bool, monkeypatch):

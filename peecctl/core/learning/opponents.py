@@ -39,6 +39,7 @@ import copy
 import numpy as np
 
 from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.learning.agents.networks import LaneSubset
 from peecctl.core.learning.methods import build_players
 from peecctl.core.simulation.mediator import OpponentEstimate
 from peecctl.core.simulation.reference import reference_player
@@ -102,10 +103,12 @@ class LaneMix:
     def modes(self, modes: np.ndarray) -> None:
         """Set at episode starts; the lanes of each other player follow from them once, not every step."""
         self._modes = modes
-        self._lanes = [(lanes, player) for mode, players in self.others.items()
+        count = len(modes)
+        self._lanes = [(lanes, player, LaneSubset.of(np.flatnonzero(lanes), count))
+                       for mode, players in self.others.items()
                        for lanes, player in zip(shares(modes == mode, len(players)), players, strict=True)
                        if lanes.any()]
-        self._own = np.flatnonzero(~np.isin(modes, list(self.others)))  # the lanes the learner plays
+        self._own = LaneSubset.of(np.flatnonzero(~np.isin(modes, list(self.others))), count)  # the learner's lanes
 
     def _players(self):
         return [self.learner, *(player for players in self.others.values() for player in players)]
@@ -129,8 +132,8 @@ class LaneMix:
         fallback = OpponentEstimate(inputs["last_observed"][:, :2], np.zeros(len(self.modes)))  # no opponent model
         own = own or fallback
         position, sigma = np.array(own.position, dtype=float), np.array(own.sigma, dtype=float)
-        for lanes, player in self._lanes:
-            with _on_lanes(player, np.flatnonzero(lanes)):
+        for lanes, player, subset in self._lanes:
+            with _on_lanes(player, subset):
                 theirs = player.estimate(inputs) or fallback
             position[lanes], sigma[lanes] = np.asarray(theirs.position)[lanes], np.asarray(theirs.sigma)[lanes]
         return OpponentEstimate(position, sigma)
@@ -138,8 +141,8 @@ class LaneMix:
     def act(self, obs: np.ndarray, deterministic: bool):
         with _on_lanes(self.learner, self._own):
             out = self.learner.act(obs, deterministic)
-        for lanes, player in self._lanes:
-            with _on_lanes(player, np.flatnonzero(lanes)):
+        for lanes, player, subset in self._lanes:
+            with _on_lanes(player, subset):
                 theirs = player.act(obs, True)
             if self.role == "pursuer":
                 out = (np.where(lanes, theirs[0], out[0]), np.where(lanes, theirs[1], out[1]).astype(np.int64))
@@ -148,9 +151,9 @@ class LaneMix:
         return out
 
 
-def _on_lanes(player, lanes: np.ndarray):
-    """A learned player (the learner, a past checkpoint) computes the lanes ``lanes`` (indices) only;
-    any other player (scripted) computes every lane."""
+def _on_lanes(player, lanes: LaneSubset | None):
+    """A learned player (the learner, a past checkpoint) computes the lanes ``lanes`` only; any other
+    player (scripted) computes every lane."""
     return player.on_lanes(lanes) if hasattr(player, "on_lanes") else contextlib.nullcontext()
 
 

@@ -20,7 +20,7 @@ Public API:
   episode_starts=None) -> (out, hidden)``, ``initial_state(batch, device) -> hidden``.
 - :func:`reset_lanes` ``(hidden, mask (B,) bool) -> hidden``: zero the lanes that start anew.
 - :func:`select_lanes` ``(hidden, index) -> hidden``: the state of some lanes.
-- :func:`step_on_lanes` ``(net, x, hidden, lanes) -> (out, hidden)``: a net's step on some lanes only.
+- :class:`LaneSubset`, :func:`step_on_lanes` ``(net, x, hidden, subset) -> (out, hidden)``: a net's step on some lanes only.
 - :class:`SequenceNet` ``(in_dim, hidden_dim, out_dim, memory, activation="relu")``: memory ->
   Linear+ReLU (or tanh) -> Linear; the TD3 actor, the PPO policy and value, and the opponent model.
 - :class:`QNet` ``(obs_dim, action_dim, hidden_dim, memory)``: a TD3 critic whose memory reads
@@ -33,6 +33,7 @@ Public API:
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -78,32 +79,54 @@ def select_lanes(hidden: Hidden, index) -> Hidden:
     return hidden[0][:, index], hidden[1][:, index]
 
 
-def step_on_lanes(net: SequenceNet, x: torch.Tensor, hidden: Hidden, lanes) -> tuple[torch.Tensor, Hidden]:
-    """``net(x, hidden)`` with the memory computed on the lanes ``lanes`` only (indices into B; None:
-    every lane), the net's costly part: the head runs on every lane, its input zero on the others.
+@dataclass(frozen=True)
+class LaneSubset:
+    """Some lanes of a batch, in the form :func:`step_on_lanes` uses (built once per lane assignment).
+
+    ``lanes`` the lanes (sorted indices); ``computed`` those and as many others as bring the count
+    to ``COMPACT_MIN_LANES`` (sorted); ``mine`` where ``lanes`` sit in ``computed``; ``batch`` B.
+    """
+
+    batch: int
+    lanes: torch.Tensor
+    computed: torch.Tensor
+    mine: torch.Tensor
+
+    @classmethod
+    def of(cls, lanes, batch: int) -> LaneSubset | None:
+        """The subset ``lanes`` (indices) of ``batch`` lanes; None when it is every lane."""
+        lanes = np.unique(np.asarray(lanes, np.int64))
+        if len(lanes) == batch:
+            return None
+        filler = np.setdiff1d(np.arange(batch), lanes)[: max(0, COMPACT_MIN_LANES - len(lanes))]
+        computed = np.union1d(lanes, filler)
+        return cls(batch, torch.as_tensor(lanes), torch.as_tensor(computed),
+                   torch.as_tensor(np.searchsorted(computed, lanes)))
+
+
+def step_on_lanes(net: SequenceNet, x: torch.Tensor, hidden: Hidden,
+                  subset: LaneSubset | None) -> tuple[torch.Tensor, Hidden]:
+    """``net(x, hidden)`` computed for the lanes of ``subset`` (None: every lane).
 
     ``x`` (T, B, in_dim). Returns ``out`` (T, B, out_dim), a placeholder in the other lanes (the
-    head of a zero memory), and the state in which only ``lanes`` advanced. Each computed lane's
-    numbers are those of the whole batch: the memory runs on at least ``COMPACT_MIN_LANES`` lanes
-    (other lanes fill it up, their results dropped), the batch size down to which a row of the
-    LSTM's products does not depend on the others (evaluation's compaction rests on it too); the
-    head stays on the whole batch because a product with one output column (a steering, a logit,
-    a value) rounds a row by its place in the batch (tests/test_lanes.py). Training acts this way
-    where another player takes a learner's lanes (``training.opponents``).
+    last layer's bias), and the state in which only those lanes advanced. Each computed lane's
+    numbers are those of the whole batch: the memory and the head's hidden layer run on at least
+    ``COMPACT_MIN_LANES`` lanes (``subset.computed``: other lanes fill it up, their results dropped),
+    the batch size down to which a row of those products does not depend on the others
+    (evaluation's compaction rests on it too); the last layer runs on the whole batch, because a
+    product with one output column (a steering, a logit, a value) rounds a row by its place in the
+    batch (tests/test_lanes.py). Training acts this way where another player takes a learner's
+    lanes (``training.opponents``).
     """
-    batch = x.shape[1]
-    if lanes is None or len(lanes) == batch:
+    if subset is None:
         return net(x, hidden)
-    lanes = np.asarray(lanes, np.int64)
-    filler = np.setdiff1d(np.arange(batch), lanes)[: max(0, COMPACT_MIN_LANES - len(lanes))]
-    computed = np.union1d(lanes, filler)  # sorted
-    index = torch.as_tensor(computed, device=x.device)
-    features, new = net.memory(x[:, index], select_lanes(hidden, index))
-    mine = torch.as_tensor(np.searchsorted(computed, lanes), device=x.device)  # where ``lanes`` sit in ``computed``
-    target = torch.as_tensor(lanes, device=x.device)
-    full = features.new_zeros((features.shape[0], batch, features.shape[2]))
-    full[:, target] = features[:, mine]
-    return net.head(full), tuple(h.index_copy(1, target, n[:, mine]) for h, n in zip(hidden, new, strict=True))
+    device = x.device
+    computed, mine, lanes = subset.computed.to(device), subset.mine.to(device), subset.lanes.to(device)
+    features, new = net.memory(x[:, computed], select_lanes(hidden, computed))
+    inner = net.head[:-1](features)
+    full = inner.new_zeros((inner.shape[0], subset.batch, inner.shape[2]))
+    full[:, lanes] = inner[:, mine]
+    return net.head[-1](full), tuple(h.index_copy(1, lanes, n[:, mine]) for h, n in zip(hidden, new, strict=True))
 
 
 class MemoryCore(nn.Module):

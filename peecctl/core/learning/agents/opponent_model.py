@@ -191,7 +191,7 @@ class OpponentModel:
         """Estimated opponent position (B, 2) and sigma (B,), in metres; the memory advances.
 
         ``episode_starts`` (B,) bool: lanes whose episode began since the last call; their
-        memory is reset first (and the reset recorded with the step). ``lanes`` (indices): the
+        memory is reset first (and the reset recorded with the step). ``lanes`` (a ``LaneSubset``): the
         network runs on those lanes only (:func:`step_on_lanes`); the others' estimates are
         placeholders (the last observed position, the sigma of a zero output).
         """

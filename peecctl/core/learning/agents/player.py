@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from peecctl.core.foundation.config import AgentConfig, PEECConfig
+from peecctl.core.learning.agents.networks import LaneSubset
 from peecctl.core.learning.agents.opponent_model import OpponentModel
 from peecctl.core.simulation.features import observation_dim
 from peecctl.core.simulation.mediator import OpponentEstimate
@@ -61,7 +62,7 @@ class LearningPlayer:
         # the reference query rule, what ppo.imitation pulls a query policy (SHADOW's, MultiHead PPO's) towards
         self.reference_query = reference_query(self.agent.ppo.imitation_period, config.game)
         self.starts = np.ones(lanes, dtype=bool)  # lanes whose episode began since the last estimate
-        self.acting_lanes: np.ndarray | None = None  # set by on_lanes: the only lanes act and estimate compute
+        self.acting_lanes: LaneSubset | None = None  # set by on_lanes: the only lanes act and estimate compute
         self.transitions = 0  # valid transitions observed so far (all lanes)
         self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates
 
@@ -102,12 +103,11 @@ class LearningPlayer:
         raise NotImplementedError
 
     @contextmanager
-    def on_lanes(self, lanes: np.ndarray):
-        """Inside the block ``act`` and ``estimate`` run the networks on the lanes ``lanes``
-        (indices) only, where a player computes per lane (SHADOW's modules, every opponent model):
+    def on_lanes(self, lanes: LaneSubset | None):
+        """Inside the block ``act`` and ``estimate`` run the networks on the lanes ``lanes`` only, where a player computes per lane (SHADOW's modules, every opponent model):
         the other lanes get placeholders and their memory does not advance. :class:`LaneMix` uses
         it for the lanes another player takes; the numbers of the computed lanes are unchanged."""
-        saved, self.acting_lanes = self.acting_lanes, np.asarray(lanes, dtype=np.int64)
+        saved, self.acting_lanes = self.acting_lanes, lanes
         try:
             yield self
         finally:

@@ -250,7 +250,7 @@ class RecurrentPPO:
     def act(self, obs, deterministic: bool = False, lanes=None):
         """q (B,) int64, its log-probability (B,) and V(obs) (B,) for observations (B, obs_dim).
 
-        ``lanes`` (indices): the networks run on those lanes only (:func:`step_on_lanes`); the
+        ``lanes`` (a ``LaneSubset``): the networks run on those lanes only (:func:`step_on_lanes`); the
         others get placeholders (logit 0, value 0) and the sampling uniforms are drawn for every lane."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)[None]
         logits, policy_hidden = step_on_lanes(self.policy, x, self.hidden[0], lanes)

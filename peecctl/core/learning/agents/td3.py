@@ -126,7 +126,7 @@ class RecurrentTD3:
 
         ``uniform`` (the warm-up): U(-1, 1), or with ``guide`` (B,) the guide plus Gaussian
         ``td3.warmup_noise`` (a reference warm-up, ``td3.warmup = reference``). ``lanes``
-        (indices): the actor runs on those lanes only (:func:`step_on_lanes`); the others get
+        (a :class:`LaneSubset`): the actor runs on those lanes only (:func:`step_on_lanes`); the others get
         placeholder actions and the noise is drawn for every lane as without ``lanes``."""
         obs = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
         out, self.hidden = step_on_lanes(self.actor, obs[None], self.hidden, lanes)
