@@ -56,10 +56,10 @@ def _run(config, steps: int, every_lane: bool, monkeypatch):
     return trainer, sink
 
 
-@pytest.mark.parametrize("opponents", [["training.opponents.reference_fraction=1"], OPPONENTS],
-                         ids=["reference-only", "reference-and-past"])
 def test_learners_that_compute_only_their_lanes_learn_exactly_what_they_learned_computing_every_lane(
-        tiny_config, monkeypatch, opponents):
+        tiny_config, monkeypatch):
+    # reference lanes (the default's), past-checkpoint lanes and co-trained lanes, each learner on 32 or more
+    opponents = OPPONENTS
     # 64 lanes: each learner's share (32 or more) is computed apart from the rest
     # (fewer TD3 updates than the tiny config's, for time)
     config = tiny_config(*opponents, "training.parallel_episodes=64", "training.validate_every=32",

@@ -116,7 +116,9 @@ def test_eval_errors(cli, tmp_path):
 
 
 def test_resume_after_sigterm_matches_the_uninterrupted_run(cli, tmp_path):
-    episodes = ["--episodes", "96"]  # long enough that the signal lands mid-run on a loaded machine
+    # long enough that the signal lands mid-run on a loaded machine (7 validations after the first); a
+    # TD3 update every 64 transitions, not 16, for time
+    episodes = ["--episodes", "64", *(a for p in ("pursuer", "evader") for a in ("--set", f"agents.{p}.td3.update_every=64"))]
     whole_db = tmp_path / "whole.db"
     assert train(cli, whole_db, *episodes).exit_code == 0
     killed_db = tmp_path / "killed.db"

@@ -57,14 +57,17 @@ def _bundle(cli, db, out, *extra):
     return cli.json(*_at(db), "export", *extra, "--out", out)
 
 
-def _views(cli, db) -> dict:
-    """What a user reads of the store: runs list/show/episodes/curve, the panel, the report (JSON)."""
+def _views(cli, db, pages: bool = True) -> dict:
+    """What a user reads of the store: runs list/show/episodes/curve, and with ``pages`` the panel and
+    the report (JSON)."""
     artifacts = str(Store(db, create=False, artifacts=_at(db)[3] if len(_at(db)) > 2 else None).artifacts_dir)
     views = {"list": cli.json(*_at(db), "runs", "list")}
     for run in ("first", "second"):
         views[f"show {run}"] = cli.json(*_at(db), "runs", "show", run)
         views[f"episodes {run}"] = json.loads(_ok(cli(*_at(db), "runs", "episodes", run, "--format", "json")).stdout)
         views[f"curve {run}"] = json.loads(_ok(cli(*_at(db), "runs", "curve", run, "--format", "json")).stdout)
+    if not pages:
+        return json.loads(json.dumps(views).replace(artifacts, "ARTIFACTS").replace(str(db), "DB"))
     views["panel"] = cli.json(*_at(db), "panel", "first", "--episodes", "6", "--ks", "40")
     with tempfile.TemporaryDirectory() as out:
         views["report"] = cli.json(*_at(db), "report", "--experiment", "moved", "--out", Path(out) / "report.md")
@@ -105,10 +108,10 @@ def test_importing_a_bundle_twice_changes_nothing(cli, source, tmp_path, db):
     bundle = tmp_path / "moved.db"
     _bundle(cli, source, bundle, "--experiment", "moved", "--with-checkpoints")
     cli.json(*_at(db), "import", bundle)
-    before = _views(cli, db)
+    before = _views(cli, db, pages=False)  # the pages read the same rows (the test above)
     again = cli.json(*_at(db), "import", bundle)
     assert [r["imported"] for r in again] == [False, False]
-    assert _views(cli, db) == before
+    assert _views(cli, db, pages=False) == before
 
 
 def test_a_run_there_with_other_content_is_refused_and_nothing_is_written(cli, source, tmp_path, db):
