@@ -25,7 +25,6 @@ import time
 import torch
 
 from peecctl.core.foundation.config import load_config
-from peecctl.core.learning.agents.player import LearningPlayer
 from peecctl.core.learning.training import CoTraining
 
 NO_UPDATES = [*(f"agents.{p}.{k}" for p in ("pursuer", "evader") for k in (
