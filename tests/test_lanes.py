@@ -10,8 +10,7 @@ import torch
 
 from peecctl.core.learning.agents.networks import LaneSubset, SequenceNet, step_on_lanes
 from peecctl.core.learning.agents.player import LearningPlayer
-from peecctl.core.learning.training import CoTraining, MemorySink
-from tests.training_checks import comparable
+from tests.training_checks import comparable, interrupted_run
 
 OPPONENTS = ["training.opponents.reference_episodes=8", "training.opponents.reference_fraction=0.25",
              "training.opponents.past_fraction=0.5", "training.opponents.past_pool=2",
@@ -45,13 +44,7 @@ def test_a_step_on_some_lanes_gives_those_lanes_the_whole_batchs_numbers_and_lea
 def _run(config, steps: int, every_lane: bool, monkeypatch):
     if every_lane:  # the learners compute every lane, as before step_on_lanes
         monkeypatch.setattr(LearningPlayer, "on_lanes", lambda self, lanes: contextlib.nullcontext(self))
-    trainer = CoTraining(config)
-    sink = MemorySink()
-    trainer.validate_untrained(sink)
-    for _ in range(steps):
-        trainer.step()
-        if trainer.validation_due:
-            sink.log_metrics(trainer.validate())
+    trainer, sink = interrupted_run(config, steps, save=False)
     monkeypatch.undo()
     return trainer, sink
 

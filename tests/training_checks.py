@@ -23,8 +23,9 @@ def through_a_file(state):
     return unpack(torch.load(buffer, weights_only=True))
 
 
-def interrupted_run(config, steps: int) -> tuple[CoTraining, MemorySink]:
-    """A run stopped after ``steps`` steps, as a kill between two validations would stop it."""
+def interrupted_run(config, steps: int, save: bool = True) -> tuple[CoTraining, MemorySink]:
+    """A run stopped after ``steps`` steps, as a kill between two validations would stop it
+    (``save``: with the checkpoints each validation writes)."""
     first = CoTraining(config)
     sink = MemorySink()
     first.validate_untrained(sink)
@@ -32,7 +33,8 @@ def interrupted_run(config, steps: int) -> tuple[CoTraining, MemorySink]:
         first.step()
         if first.validation_due:
             sink.log_metrics(first.validate())
-            first.save(sink)
+            if save:
+                first.save(sink)
     return first, sink
 
 
