@@ -3,6 +3,7 @@
 import os
 
 import pytest
+from filelock import FileLock
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -15,6 +16,22 @@ def pytest_collection_modifyitems(items):
         if item.nodeid.startswith("tests/store/test_store_postgres.py") or (
                 callspec is not None and callspec.params.get("backend") == "postgresql"):
             item.add_marker(pytest.mark.xdist_group("postgresql"))
+
+
+@pytest.fixture(scope="session")
+def legacy_store(tmp_path_factory):
+    """The folder of the store an older peecctl wrote (tests/legacy.py), made once per test run: the
+    pytest-xdist workers share it through the run's common temporary folder, one making it under a lock."""
+    from tests.legacy import legacy_store as make
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the folder every worker's own sits in
+    with FileLock(str(root / "legacy-store.lock")):
+        try:
+            return make(root / "legacy-store")
+        except LookupError as error:
+            pytest.skip(f"the legacy store needs the repository's history: {error}")
 
 
 @pytest.fixture

@@ -3,7 +3,6 @@ value, not today's default, and adding a field changes no stored run's grouping 
 
 import json
 import sqlite3
-from pathlib import Path
 
 import pytest
 
@@ -21,12 +20,11 @@ from peecctl.core.foundation.config import (
 )
 from peecctl.core.foundation.errors import ConfigError
 
-LEGACY_DB = Path(__file__).parent / "data" / "legacy-store" / "runs.db"
 
-
-def legacy_runs() -> list[dict]:
-    """The runs of the store an older peecctl wrote (tests/data/legacy-store): config and hash."""
-    with sqlite3.connect(f"file:{LEGACY_DB}?mode=ro", uri=True) as connection:
+@pytest.fixture
+def legacy_runs(legacy_store) -> list[dict]:
+    """The runs of the store an older peecctl wrote (tests/legacy.py): config and hash."""
+    with sqlite3.connect(f"file:{legacy_store / 'runs.db'}?mode=ro", uri=True) as connection:
         rows = connection.execute("SELECT id, config, config_hash FROM runs ORDER BY id").fetchall()
     return [{"id": i, "config": json.loads(c), "config_hash": h} for i, c, h in rows]
 
@@ -38,11 +36,11 @@ def _drop(tree: dict, dotted: str) -> None:
     del tree[last]
 
 
-def test_every_field_added_since_schema_1_says_how_peecctl_behaved_before_it():
+def test_every_field_added_since_schema_1_says_how_peecctl_behaved_before_it(legacy_runs):
     """A new config field must be listed in ADDED_FIELDS under a schema > 1, with the value that
     reproduces what peecctl did before it (and CONFIG_SCHEMA bumped): the legacy store was
     written at schema 1, so its configs hold every field of schema 1."""
-    schema1 = set(flatten_tree(legacy_runs()[0]["config"]))
+    schema1 = set(flatten_tree(legacy_runs[0]["config"]))
     later = {key for schema, added in ADDED_FIELDS.items() if schema > 1 for key in added}
     missing = sorted(set(flatten(PEECConfig())) - schema1 - later)
     assert not missing, f"fields without an ADDED_FIELDS entry (schema {CONFIG_SCHEMA + 1}): {missing}"
@@ -81,8 +79,8 @@ def test_a_config_of_a_newer_schema_is_refused():
         from_stored(to_dict(PEECConfig()), CONFIG_SCHEMA + 1)
 
 
-def test_the_stored_hashes_of_an_older_store_are_todays():
-    for run in legacy_runs():
+def test_the_stored_hashes_of_an_older_store_are_todays(legacy_runs):
+    for run in legacy_runs:
         assert config_hash(from_stored(run["config"], None)) == run["config_hash"]
 
 

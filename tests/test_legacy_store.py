@@ -1,23 +1,26 @@
-"""A store written by an older peecctl (tests/data/legacy-store, made by tests/data/make_legacy_store.py
+"""A store written by an older peecctl (made on demand by tests/legacy.py from tests/data/make_legacy_store.py
 at the commit its expected.json names) upgrades, lists, shows, evaluates and resumes to the
 numbers recorded when it was made."""
 
 import json
 import shutil
-from pathlib import Path
 
 import pytest
 
-DATA = Path(__file__).parent / "data" / "legacy-store"
-EXPECTED = json.loads((DATA / "expected.json").read_text())
 # what an older store cannot know: where and when this test runs, how long a call took
 VARYING = {"seconds", "wall_s", "episodes_per_s", "files"}
 
 
 @pytest.fixture
-def legacy_db(tmp_path):
-    shutil.copytree(DATA, tmp_path / "store", ignore=shutil.ignore_patterns("expected.json"))
+def legacy_db(tmp_path, legacy_store):
+    shutil.copytree(legacy_store, tmp_path / "store", ignore=shutil.ignore_patterns("expected.json"))
     return tmp_path / "store" / "runs.db"
+
+
+@pytest.fixture
+def expected(legacy_store) -> dict:
+    """What the older peecctl printed of its store when it made it."""
+    return json.loads((legacy_store / "expected.json").read_text())
 
 
 def _json(cli, *args):
@@ -41,34 +44,34 @@ def _steady(data):
     return data
 
 
-def test_an_older_store_lists_and_shows_its_runs_as_it_did(cli, legacy_db):
+def test_an_older_store_lists_and_shows_its_runs_as_it_did(cli, legacy_db, expected):
     _upgraded(cli, legacy_db)
-    assert _json(cli, "--db", str(legacy_db), "runs", "list") == EXPECTED["runs_list"]
+    assert _json(cli, "--db", str(legacy_db), "runs", "list") == expected["runs_list"]
     for name in ("whole", "killed"):
         shown = _json(cli, "--db", str(legacy_db), "runs", "show", name)
         assert shown.pop("config_schema") is None  # stored before configs carried a schema
-        assert shown == {**EXPECTED[f"show_{name}"], "artifacts": [
+        assert shown == {**expected[f"show_{name}"], "artifacts": [
             {**a, "file": str(legacy_db.parent / "artifacts" / a["path"])}  # the copy's files
-            for a in EXPECTED[f"show_{name}"]["artifacts"]]}
+            for a in expected[f"show_{name}"]["artifacts"]]}
 
 
-def test_an_older_run_evaluates_and_plays_its_panel_to_the_recorded_numbers(cli, legacy_db):
+def test_an_older_run_evaluates_and_plays_its_panel_to_the_recorded_numbers(cli, legacy_db, expected):
     _upgraded(cli, legacy_db)
     db = ("--db", str(legacy_db))
     evaluation = _json(cli, *db, "eval", "whole", "--episodes", "8")
-    assert _steady(evaluation) == _steady(EXPECTED["eval_whole"])
+    assert _steady(evaluation) == _steady(expected["eval_whole"])
     panel = _json(cli, *db, "panel", "whole", "--episodes", "8", "--ks", "40", "--force")
-    expected = _steady(EXPECTED["panel_whole"])
-    assert _steady(panel)["matrices"] == expected["matrices"]
-    assert _steady(panel)["verdicts"] == expected["verdicts"]
-    assert [c["eval_set"] for c in panel["cells"]] == [c["eval_set"] for c in expected["cells"]]
+    recorded = _steady(expected["panel_whole"])
+    assert _steady(panel)["matrices"] == recorded["matrices"]
+    assert _steady(panel)["verdicts"] == recorded["verdicts"]
+    assert [c["eval_set"] for c in panel["cells"]] == [c["eval_set"] for c in recorded["cells"]]
 
 
-def test_an_older_killed_run_resumes_to_the_uninterrupted_runs_numbers(cli, legacy_db):
+def test_an_older_killed_run_resumes_to_the_uninterrupted_runs_numbers(cli, legacy_db, expected):
     _upgraded(cli, legacy_db)
     db = ("--db", str(legacy_db))
     resumed = _json(cli, *db, "train", "--resume", "killed")
-    whole = EXPECTED["whole"]
+    whole = expected["whole"]
     assert resumed["status"] == "FINISHED" and resumed["episodes"] == whole["episodes"]
     assert _steady({**resumed, "run": None, "name": None}) == _steady({**whole, "run": None, "name": None})
     curve = json.loads(cli(*db, "runs", "curve", "killed", "--format", "json").stdout)
@@ -77,5 +80,5 @@ def test_an_older_killed_run_resumes_to_the_uninterrupted_runs_numbers(cli, lega
         return [(r["key"], r["step"], r["episode"], r["value"]) for r in rows
                 if r["key"].startswith(("validation/", "train/"))]
 
-    assert learned(curve) == learned(EXPECTED["curve_whole"])
+    assert learned(curve) == learned(expected["curve_whole"])
     assert learned(curve)  # the curve has learning rows to compare

@@ -1,6 +1,8 @@
-"""Write tests/data/legacy-store/: a small store made by an older commit, for tests/test_legacy_store.py.
+"""Write tests/data/legacy-store/ beside this file: a small store made by an older commit.
 
-Run once, on the commit named in the store's ``expected.json`` (``made_by``), from the repository root:
+The tests make it on demand (``tests/legacy.py``: this file copied into that commit's tree, run
+with that tree's code), so no database or checkpoint is committed. By hand, from the root of a
+checkout of the commit (``LEGACY_COMMIT`` names it in ``made_by`` where the tree is no git checkout):
 
     python tests/data/make_legacy_store.py
 
@@ -8,11 +10,12 @@ It trains, as a user would through the CLI, two tiny SHADOW runs with one config
 the end, ``killed`` interrupted by SIGINT right after its first checkpoint (KILLED, resumable),
 then evaluates ``whole`` (whose resume.pt is dropped: it is FINISHED) on 8 held-out episodes and runs its panel, and records what
 ``runs list``, ``runs show``, ``eval`` and the uninterrupted run's curve said, so that a later
-commit can check it reads, evaluates and resumes the same store to the same numbers. Kept for
-the record: later commits never run it (their API may differ).
+commit can check it reads, evaluates and resumes the same store to the same numbers. Later commits
+run it on the old commit's code only (their API may differ).
 """
 
 import json
+import os
 import shutil
 import sqlite3
 import subprocess
@@ -72,7 +75,8 @@ def main() -> None:
     for old in OUT.glob("runs.db*"):
         old.unlink()
     shutil.rmtree(OUT / "artifacts", ignore_errors=True)
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    commit = os.environ.get("LEGACY_COMMIT") or subprocess.run(
+        ["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     whole = json_of("train", "shadow", *ARGS, "--name", "whole")
     killed = peecctl("train", "shadow", *ARGS, "--name", "killed", child=CHILD)
     assert killed.returncode == 130, killed.stderr

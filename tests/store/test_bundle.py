@@ -12,7 +12,6 @@ import pytest
 from peecctl.core.store import Store
 from tests.store.conftest import Cli
 
-LEGACY = Path(__file__).parents[1] / "data" / "legacy-store"
 TINY = [
     "training.parallel_episodes=4", "training.validate_every=4", "training.validation_episodes=2",
     "training.torch_threads=1", "game.horizon=60", "training.opponents.reference_fraction=0",
@@ -142,15 +141,15 @@ def test_a_damaged_bundle_is_refused_in_one_line(cli, source, tmp_path, damage, 
     assert not (tmp_path / "target.db").exists() or not Store(tmp_path / "target.db").runs().shape[0]
 
 
-def test_a_store_of_an_older_schema_imports(cli, tmp_path, db):
+def test_a_store_of_an_older_schema_imports(cli, tmp_path, db, legacy_store):
     """The older-store fixture (schema revision 0002, written by 5c4efe4) is a bundle too."""
     old = tmp_path / "old.db"
-    shutil.copy(LEGACY / "runs.db", old)
-    expected = json.loads((LEGACY / "expected.json").read_text())
+    shutil.copy(legacy_store / "runs.db", old)
+    expected = json.loads((legacy_store / "expected.json").read_text())
     imported = cli.json(*_at(db), "import", old)
     assert sorted(r["name"] for r in imported) == ["killed", "whole"]
     assert cli.json(*_at(db), "runs", "list") == expected["runs_list"]
-    assert shutil.os.path.getsize(old) == (LEGACY / "runs.db").stat().st_size  # the bundle itself is left as it was
+    assert shutil.os.path.getsize(old) == (legacy_store / "runs.db").stat().st_size  # the bundle itself is left as it was
 
 
 def test_export_needs_runs_and_a_file(cli, source, tmp_path):
