@@ -26,7 +26,7 @@ def test_a_step_on_some_lanes_gives_those_lanes_the_whole_batchs_numbers_and_lea
     x = torch.randn(1, 64, 12)
     hidden = tuple(torch.randn(1, 64, width) for _ in range(2))
     whole, whole_hidden = net(x, hidden)
-    placeholder = net.head[-1].bias  # the last layer's bias
+    placeholder = net.output_layer.bias  # the last layer's bias
     for count in (1, 3, 7, 31, 33, 35, 63):  # fewer lanes than COMPACT_MIN_LANES, and more; odd counts
         lanes = np.sort(np.random.default_rng(count).choice(64, count, replace=False))
         others = np.setdiff1d(np.arange(64), lanes)

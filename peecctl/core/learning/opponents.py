@@ -93,6 +93,7 @@ class LaneMix:
     def __init__(self, role: str, learner, others: dict[int, list], lanes: int):
         self.role, self.learner, self.others = role, learner, others
         self.features = learner.features
+        self._assigned: np.ndarray | None = None  # the modes the lanes below were built for
         self.modes = np.full(lanes, CO_TRAINED, dtype=np.int64)
 
     @property
@@ -101,8 +102,12 @@ class LaneMix:
 
     @modes.setter
     def modes(self, modes: np.ndarray) -> None:
-        """Set at episode starts; the lanes of each other player follow from them once, not every step."""
+        """Set at episode starts; the lanes of each other player follow from them once, not every step,
+        and only when some lane's mode changed (``Opponents`` assigns in place, so a copy is kept)."""
         self._modes = modes
+        if self._assigned is not None and np.array_equal(self._assigned, modes):
+            return
+        self._assigned = modes.copy()
         count = len(modes)
         self._lanes = [(lanes, player, LaneSubset.of(np.flatnonzero(lanes), count))
                        for mode, players in self.others.items()

@@ -123,10 +123,10 @@ def step_on_lanes(net: SequenceNet, x: torch.Tensor, hidden: Hidden,
     device = x.device
     computed, mine, lanes = subset.computed.to(device), subset.mine.to(device), subset.lanes.to(device)
     features, new = net.memory(x[:, computed], select_lanes(hidden, computed))
-    inner = net.head[:-1](features)
+    inner = net.hidden_layer(features)
     full = inner.new_zeros((inner.shape[0], subset.batch, inner.shape[2]))
     full[:, lanes] = inner[:, mine]
-    return net.head[-1](full), tuple(h.index_copy(1, lanes, n[:, mine]) for h, n in zip(hidden, new, strict=True))
+    return net.output_layer(full), tuple(h.index_copy(1, lanes, n[:, mine]) for h, n in zip(hidden, new, strict=True))
 
 
 class MemoryCore(nn.Module):
@@ -214,6 +214,15 @@ class SequenceNet(nn.Module):
     def forward(self, x, hidden=None, episode_starts=None):
         features, hidden = self.memory(x, hidden, episode_starts)
         return self.head(features), hidden
+
+    def hidden_layer(self, features: torch.Tensor) -> torch.Tensor:
+        """The head's first layer and nonlinearity (``head`` is hidden_layer, then output_layer)."""
+        return self.head[1](self.head[0](features))
+
+    @property
+    def output_layer(self) -> nn.Linear:
+        """The head's last layer: hidden -> out_dim."""
+        return self.head[2]
 
 
 class QNet(nn.Module):
