@@ -125,6 +125,11 @@ def _train_one(store, cfg: PEECConfig | None, *, name: str | None = None, experi
                device: str = "cpu", as_json: bool = False, resume: str | None = None) -> dict:
     """Train one run (or continue ``resume``) with a progress bar; returns its summary."""
     # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.stored_players import (
+        check_recorded,
+        resolve_stored_players,
+        stored_params,
+    )
     from peecctl.core.foundation.serialization import unpack
     from peecctl.core.learning.methods import method_label
     from peecctl.core.learning.training import CoTraining
@@ -140,15 +145,19 @@ def _train_one(store, cfg: PEECConfig | None, *, name: str | None = None, experi
             raise UsageError(f"run {run_id} is {info['status']}: only a KILLED or FAILED run can be resumed")
         cfg = from_stored(info["config"], info.get("config_schema"))  # as the run had it, not today's defaults
         set_threads(cfg)
-        trainer = CoTraining(cfg, device)
+        stored = resolve_stored_players(store, cfg)  # the frozen opponents it trained against
+        check_recorded(store, run_id, stored)
+        trainer = CoTraining(cfg, device, stored=stored)
         state = store.load_resume_state(run_id)
         trainer.load_state_dict(unpack(state))
         store.delete_metrics_after(run_id, episode=trainer.episodes_done)
         recorder = store.resume_run(run_id, device=device)
     else:
         set_threads(cfg)
-        trainer = CoTraining(cfg, device)
-        recorder = store.start_run(cfg.method.name, config=cfg, experiment=experiment, name=name, device=device)
+        stored = resolve_stored_players(store, cfg)  # run:... opponents and starting points, before anything is written
+        trainer = CoTraining(cfg, device, stored=stored)
+        recorder = store.start_run(cfg.method.name, config=cfg, experiment=experiment, name=name, device=device,
+                                   extra_params=stored_params(stored))
 
     label = method_label(cfg)
     run_info = store.run(recorder.id)

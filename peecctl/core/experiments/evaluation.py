@@ -28,7 +28,7 @@ from peecctl.core.foundation.errors import UsageError
 from peecctl.core.foundation.seeding import EVALUATION, episode_seeds
 from peecctl.core.foundation.serialization import unpack
 from peecctl.core.learning.agents.networks import autocast
-from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.agents.player import SAMPLED_QUERY_SEED, LearningPlayer
 from peecctl.core.learning.methods import build_players
 from peecctl.core.simulation.rollout import play_episodes
 from peecctl.core.store.checkpoints import load_checkpoint
@@ -37,8 +37,6 @@ from peecctl.core.store.checkpoints import load_checkpoint
 EVALUATION_SECTIONS = ("game", "rewards")
 #: Evaluation settings an evaluation may also change (they change the numbers, so the set id names them).
 EVALUATION_KEYS = ("evaluation.amp", "evaluation.query")
-#: The hash seed of ``evaluation.query = sampled``: the same state draws the same query in every evaluation.
-SAMPLED_QUERY_SEED = 20_240_602
 
 
 def _dotted(tree: dict, prefix: str = "") -> list[str]:

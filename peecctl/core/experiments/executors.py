@@ -69,6 +69,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from peecctl.core.analysis.metrics import compute_metrics
 from peecctl.core.experiments.evaluation import evaluate
+from peecctl.core.experiments.stored_players import stored_params
 from peecctl.core.foundation.config import PEECConfig, config_hash, from_dict, to_dict
 from peecctl.core.foundation.errors import UsageError
 from peecctl.core.foundation.serialization import pack, unpack
@@ -105,6 +106,8 @@ class Job:
             it); None: kept in memory only.
         resume: continue from the resume state in ``state_dir`` if there is one for this job's
             config; otherwise (and when False) the folder is emptied and training starts at 0.
+        stored: (role, name) -> :class:`~peecctl.core.learning.stored.StoredPlayer` of every ``run:...``
+            the config names (frozen opponents, starting points), loaded by the driver.
     """
 
     name: str
@@ -114,6 +117,7 @@ class Job:
     device: str = "cpu"
     state_dir: str | None = None
     resume: bool = False
+    stored: dict = field(default_factory=dict)
 
     @property
     def method(self) -> str:
@@ -285,16 +289,17 @@ def run_job(job: Job, torch_threads: int = 1) -> JobResult:
         torch.set_num_threads(max(1, config.training.torch_threads or int(torch_threads)))
         folder, state, result.note = _prepare_state_dir(job)
         sink = _job_sink(job, folder)
-        trainer = CoTraining(config, job.device)
+        trainer = CoTraining(config, job.device, stored=job.stored)
         if state is not None:
             trainer.load_state_dict(unpack(state.training))
             sink.rows, sink.checkpoints = list(state.rows), dict(state.checkpoints)
             result.resumed_from = state.episodes
         trainer.run(sink)
         result.train_seconds = time.perf_counter() - tic
-        result.eval_set, result.episodes = evaluate(
-            config, trainer.policy_state_dict(), episodes=job.eval_episodes, eval_seed=job.eval_seed,
-            device=job.device)
+        if config.training.opponents.learner == "both":  # a single learner's own pair is no pair: not evaluated
+            result.eval_set, result.episodes = evaluate(
+                config, trainer.policy_state_dict(), episodes=job.eval_episodes, eval_seed=job.eval_seed,
+                device=job.device)
     except Exception as exc:  # the driver records it; KeyboardInterrupt is not caught
         result.error = _describe(exc)
     if sink is not None:
@@ -766,7 +771,8 @@ def run_sweep(store, experiment: str, jobs: Sequence[Job], executor: Executor, *
                     if old is not None:
                         store.delete_run(old)  # soft: its rows stay, hidden; the rerun names it retry_of
                     run_id = store.create_run(job.method, config=job.peec_config(), experiment=experiment,
-                                              name=job.name, device=job.device, retry_of=old)
+                                              name=job.name, device=job.device, retry_of=old,
+                                              extra_params=stored_params(job.stored))
                     token = ("submitting", run_id)  # so an interrupt here still ends the run
                     in_flight[token] = (job, run_id)
                     in_flight[executor.submit(job)] = in_flight.pop(token)

@@ -40,6 +40,10 @@ PURSUER_FEATURES = ("bearing", "distance", "shot_probability", "wall_ahead")
 EVADER_FEATURES = ("bearing", "distance", "wall_ahead")
 #: The reference evaders a learner may train against (SPEC 4b; peecctl/core/simulation/reference.py).
 TRAINING_REFERENCE_EVADERS = ("flee", "random-steering")
+#: A stored run's player as an opponent or a starting point: ``run:REF`` or ``run:REF@EPISODE`` (REF a run
+#: id, id prefix or name; EPISODE the training episodes of one of its policy checkpoints, default its latest).
+STORED_PLAYER = r"run:[A-Za-z0-9][A-Za-z0-9_.-]*(@\d+)?"
+_STORED_HINT = "run:REF[@EPISODE] (a stored run's player at its checkpoint of EPISODE training episodes, default the latest)"
 
 KNOT = 1852.0 / 3600.0  # m/s
 #: The paper's learning rate (SPEC section 4): every optimiser's unless a learner's own ``lr`` says otherwise.
@@ -364,15 +368,22 @@ class OpponentsConfig:
         ("scripted-k40",),
         "the reference pursuers the learned evader meets; several (scripted-k0,scripted-k40) take its reference "
         "lanes in turn, lane by lane",
-        min_items=1, pattern=(r"scripted-k\d+", "scripted-kK with K >= 0 (the scripted pursuer that queries every K steps)"))
+        min_items=1, pattern=(rf"scripted-k\d+|{STORED_PLAYER}",
+                              f"scripted-kK with K >= 0 (the scripted pursuer that queries every K steps) or {_STORED_HINT}"))
     reference_evader: Names = _field(
         ("random-steering",),
         "the reference evaders the learned pursuer meets; several take its reference lanes in turn, lane by lane",
-        min_items=1, choices=TRAINING_REFERENCE_EVADERS)
+        min_items=1, pattern=("|".join([*TRAINING_REFERENCE_EVADERS, STORED_PLAYER]),
+                              f"{', '.join(TRAINING_REFERENCE_EVADERS)} or {_STORED_HINT}"))
     past_fraction: float = _field(
         0.0, "share of lanes in which a learner meets a past checkpoint of its opponent (half for each learner), "
              "drawn from the last opponents.past_pool validation checkpoints, redrawn at every validation", ge=0, le=1)
     past_pool: int = _field(4, "how many of the latest validation checkpoints the past opponents are drawn from", ge=1)
+    learner: str = _field(
+        "both", "which players learn: both, or only the pursuer (every lane against opponents.reference_evader) or "
+                "the evader (every lane against opponents.reference_pursuer), e.g. a best response to a frozen "
+                "player (peecctl exploit); validation then plays the learner against the first of those",
+        choices=("both", "pursuer", "evader"))
 
 
 @dataclass
@@ -401,6 +412,12 @@ class TrainingConfig:
     curriculum_speed_ratio: float = _field(
         1.0, "the upper bound of rho at the start of the curriculum (clipped into game.speed_ratio)", gt=0)
     opponents: OpponentsConfig = _section(OpponentsConfig, "whom the learners meet during training")
+    init_pursuer: str = _field(
+        "", "start the pursuer from a stored run's pursuer (its acting networks; same method and sizes): "
+            f"{_STORED_HINT}; empty: freshly initialised", pattern=(f"|{STORED_PLAYER}", f"empty or {_STORED_HINT}"))
+    init_evader: str = _field(
+        "", "start the evader from a stored run's evader, as training.init_pursuer",
+        pattern=(f"|{STORED_PLAYER}", f"empty or {_STORED_HINT}"))
 
 
 @dataclass
@@ -667,7 +684,7 @@ def describe(config) -> list[tuple[str, Any, str]]:
 #: The layout of the config a run stores (``runs.config_schema``). Adding a field: bump this,
 #: and give the field, under the new number in ``ADDED_FIELDS``, the value that reproduces what
 #: peecctl did before the field existed (``tests/test_config_schema.py`` fails until you do).
-CONFIG_SCHEMA = 1
+CONFIG_SCHEMA = 2
 
 
 @dataclass(frozen=True)
@@ -710,6 +727,11 @@ ADDED_FIELDS: dict[int, dict[str, Any]] = {
         }),
         "agents.pursuer.ppo.lr": SameAs("agents.pursuer.lr"),
         "agents.evader.ppo.lr": SameAs("agents.evader.lr"),
+    },
+    2: {  # stored players as opponents and starting points (peecctl exploit)
+        "training.opponents.learner": "both",
+        "training.init_pursuer": "",
+        "training.init_evader": "",
     },
 }
 

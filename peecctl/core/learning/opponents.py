@@ -23,6 +23,12 @@ assigned at each episode start from the lane's index, so the assignment is deter
 - The past opponents are the acting networks of the last ``past_pool`` validation
   checkpoints (exactly what the run stores as its "checkpoint" artifacts), one per role
   at a time, redrawn after every validation.
+- A reference may be a stored run's player, ``run:REF[@EPISODE]``: a
+  :class:`~peecctl.core.learning.stored.FrozenPlayer` with that checkpoint's weights.
+- ``learner = "pursuer"`` (``"evader"``): only that player learns, and every lane is
+  ``vs-reference-evader`` (``vs-reference-pursuer``) from the first episode: a best response to
+  the reference players of the other role (``peecctl exploit``). It needs ``reference_fraction`` 1
+  and ``past_fraction`` 0 (no lane is left for anything else).
 
 :class:`LaneMix` is the rollout Player that plays one role: the learner on its own lanes (its
 networks run on those only: ``LearningPlayer.on_lanes``; its memory of the others stands still
@@ -39,8 +45,10 @@ import copy
 import numpy as np
 
 from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.foundation.errors import UsageError
 from peecctl.core.learning.agents.networks import LaneSubset
 from peecctl.core.learning.methods import build_players
+from peecctl.core.learning.stored import FrozenPlayer, check_compatible, is_stored, require
 from peecctl.core.simulation.mediator import OpponentEstimate
 from peecctl.core.simulation.reference import reference_player
 
@@ -54,15 +62,30 @@ REFERENCE_MODE = {"pursuer": VS_REFERENCE_PURSUER, "evader": VS_REFERENCE_EVADER
 PAST_MODE = {"pursuer": VS_PAST_PURSUER, "evader": VS_PAST_EVADER}
 
 
+#: ``training.opponents.learner`` -> the one mode of every lane when a single player learns.
+ALONE = {"pursuer": VS_REFERENCE_EVADER, "evader": VS_REFERENCE_PURSUER}
+OTHER_ROLE = {"pursuer": "evader", "evader": "pursuer"}
+
+
 def uses_others(config: PEECConfig) -> bool:
     """True when some lane meets an opponent other than the co-trained one."""
     o = config.training.opponents
-    return o.reference_episodes > 0 or o.reference_fraction > 0 or o.past_fraction > 0
+    return o.reference_episodes > 0 or o.reference_fraction > 0 or o.past_fraction > 0 or o.learner != "both"
+
+
+def check_learner(config: PEECConfig) -> None:
+    """Refuse (one line) a single learner with lanes left for co-training or past checkpoints."""
+    o = config.training.opponents
+    if o.learner != "both" and (o.reference_fraction != 1 or o.past_fraction != 0):
+        raise UsageError(f"training.opponents.learner = {o.learner}: every lane meets a reference "
+                         f"{OTHER_ROLE[o.learner]}, so set training.opponents.reference_fraction=1 and past_fraction=0")
 
 
 def lane_modes(lanes: int, config: PEECConfig, episodes_started: int, have_past: bool) -> np.ndarray:
     """The mode (B,) of an episode starting now in each lane (see the module docstring)."""
     o = config.training.opponents
+    if o.learner != "both":
+        return np.full(lanes, ALONE[o.learner], dtype=np.int64)
     modes = np.full(lanes, CO_TRAINED, dtype=np.int64)
     index = np.arange(lanes)
     if episodes_started < o.reference_episodes:
@@ -162,13 +185,27 @@ def _on_lanes(player, lanes: LaneSubset | None):
     return player.on_lanes(lanes) if hasattr(player, "on_lanes") else contextlib.nullcontext()
 
 
-class Opponents:
-    """The lane modes, the reference players and the pool of past checkpoints of one training run."""
+def opponent_player(name: str, role: str, config: PEECConfig, stored, device, lanes: int):
+    """The reference player ``name`` of ``role``: scripted, or a stored run's frozen player (``run:...``,
+    from ``stored``; it acts in ``evaluation.amp``)."""
+    if not is_stored(name):
+        return reference_player(name, config.game)
+    player = require(stored, name, role)
+    check_compatible(player, config, "opponent")
+    return FrozenPlayer(player, device, lanes, config.evaluation.amp)
 
-    def __init__(self, config: PEECConfig, learners: dict, lanes: int, seed: int, device="cpu"):
+
+class Opponents:
+    """The lane modes, the reference players and the pool of past checkpoints of one training run.
+
+    ``stored``: (role, name) -> :class:`~peecctl.core.learning.stored.StoredPlayer` of every
+    ``run:...`` reference the config names."""
+
+    def __init__(self, config: PEECConfig, learners: dict, lanes: int, seed: int, device="cpu", stored=None):
 
         o = config.training.opponents
-        self.config, self.lanes = config, lanes
+        check_learner(config)
+        self.config, self.lanes, self.device, self.stored = config, lanes, device, dict(stored or {})
         self.modes = np.full(lanes, CO_TRAINED, dtype=np.int64)
         self.rng = np.random.default_rng(seed)
         self.pool: dict[str, list[tuple[int, dict]]] = {"pursuer": [], "evader": []}  # (episode, policy state)
@@ -176,8 +213,9 @@ class Opponents:
         self.past = None
         if o.past_fraction > 0:
             self.past = build_players(config, device, seed=0, lanes=lanes, learning=False)
-        references = {"pursuer": [reference_player(name, config.game) for name in o.reference_pursuer],
-                      "evader": [reference_player(name, config.game) for name in o.reference_evader]}
+        references = {role: [opponent_player(name, role, config, self.stored, device, lanes) for name in names]
+                      for role, names in (("pursuer", o.reference_pursuer), ("evader", o.reference_evader))}
+        self.references = references
         self.players = {}
         for role, learner in learners.items():
             others = {REFERENCE_MODE[role]: references[role]}
@@ -185,6 +223,12 @@ class Opponents:
                 others[PAST_MODE[role]] = [self.past[role]]
             self.players[role] = LaneMix(role, learner, others, lanes)
         self.episodes = np.zeros(len(MODE_NAMES), dtype=np.int64)  # episodes started per mode, all run
+
+    def validation_opponent(self, role: str):
+        """The opponent a single learner validates against: a fresh instance (own memory) of the first
+        reference player of ``role``."""
+        names = getattr(self.config.training.opponents, f"reference_{role}")
+        return opponent_player(names[0], role, self.config, self.stored, self.device, 1)
 
     def learns(self, role: str) -> np.ndarray:
         """(B,) bool: the lanes in which ``role``'s learner plays."""
@@ -227,7 +271,9 @@ class Opponents:
             for role, player in self.past.items()}
         return {"modes": self.modes.copy(), "rng": copy.deepcopy(self.rng.bit_generator.state),
                 "pool": copy.deepcopy(self.pool), "active": dict(self.active), "episodes": self.episodes.copy(),
-                "past_memory": past_memory}
+                "past_memory": past_memory,
+                "reference_memory": {role: [p.acting_state() if hasattr(p, "acting_state") else None for p in players]
+                                     for role, players in self.references.items()}}
 
     def load_state_dict(self, state: dict) -> None:
         self.modes = np.array(state["modes"])
@@ -237,6 +283,10 @@ class Opponents:
         self.episodes = np.array(state["episodes"])
         for player in self.players.values():
             player.modes = self.modes
+        for role, memories in state.get("reference_memory", {}).items():
+            for player, memory in zip(self.references[role], memories, strict=True):
+                if memory is not None:
+                    player.restore_acting_state(memory)
         if self.past is not None:
             for role, player in self.past.items():
                 for episode, policy in self.pool[role]:

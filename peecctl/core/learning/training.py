@@ -21,7 +21,8 @@ with a past checkpoint of its opponent. A learner learns only from the lanes it 
 ``training.curriculum_episodes`` widens rho's range over the first episodes.
 
 Every ``training.validate_every`` finished episodes (and at the end) the current policies
-play the ``training.validation_episodes`` fixed validation episodes deterministically, on a
+play the ``training.validation_episodes`` fixed validation episodes deterministically (a single
+learner, ``training.opponents.learner``, against its first reference opponent), on a
 memory of their own, in the precision of held-out evaluation (``evaluation.amp``); the validation metrics, the means of the losses and of the training
 episodes since the last validation go to the sink (the run's metrics), and a checkpoint is
 written: the policies (kind "checkpoint", kept for every validation) and the whole training
@@ -51,8 +52,9 @@ from peecctl.core.foundation.threads import player_pool
 from peecctl.core.learning.agents.networks import autocast, precision
 from peecctl.core.learning.agents.player import LearningPlayer
 from peecctl.core.learning.methods import build_players
-from peecctl.core.learning.opponents import Opponents, uses_others
+from peecctl.core.learning.opponents import OTHER_ROLE, Opponents, uses_others
 from peecctl.core.learning.shaping import distance_shaping, estimate_error, information_shaping
+from peecctl.core.learning.stored import check_compatible, require
 from peecctl.core.simulation.game import CAPTURE, SHOT, TIMEOUT, PEECGame
 from peecctl.core.simulation.mediator import Mediator
 from peecctl.core.simulation.rollout import play_episodes, step_players
@@ -111,10 +113,12 @@ class CoTraining:
     """Co-training of a pursuer (``config.method.name``: SHADOW or a baseline) and a SHADOW evader.
 
     Parameters: ``config`` the resolved config (its ``training`` section sets the budget and
-    protocol); ``device`` torch device for every network.
+    protocol); ``device`` torch device for every network; ``stored`` (role, name) ->
+    :class:`~peecctl.core.learning.stored.StoredPlayer` of every ``run:...`` the config names
+    (frozen opponents, ``training.init_*`` starting points), resolved from the store by the caller.
     """
 
-    def __init__(self, config: PEECConfig, device: str | torch.device = "cpu"):
+    def __init__(self, config: PEECConfig, device: str | torch.device = "cpu", stored=None):
         self.config = config
         tc = config.training
         self.device = torch.device(device)
@@ -123,12 +127,23 @@ class CoTraining:
             precision(amp, self.device, key)  # bf16 where it cannot run is refused here, before anything is stored
         self.lanes = lanes = min(tc.parallel_episodes, tc.episodes)
         self.players = build_players(config, self.device, tc.seed, lanes)
+        stored = dict(stored or {})
+        for role, name in (("pursuer", tc.init_pursuer), ("evader", tc.init_evader)):
+            if name:  # a learner that starts from a stored run's player (training.init_*)
+                start = require(stored, name, role)
+                check_compatible(start, config, "init")
+                self.players[role].start_from(start.policy, start.learner)
         for player in self.players.values():
             player.explore = True
         # whom the learners meet in each lane (training.opponents); the paper's co-training: None
-        self.opponents = Opponents(config, self.players, lanes, seed=tc.seed, device=self.device) if uses_others(
-            config) else None
+        self.opponents = Opponents(config, self.players, lanes, seed=tc.seed, device=self.device,
+                                   stored=stored) if uses_others(config) else None
         self.acting = self.players if self.opponents is None else self.opponents.players
+        # what validation plays: the two learners, or a single learner against its first reference opponent
+        self.validation_players = dict(self.players)
+        if tc.opponents.learner != "both":
+            frozen = OTHER_ROLE[tc.opponents.learner]
+            self.validation_players[frozen] = self.opponents.validation_opponent(frozen)
         # the two players' updates, acting and validation in two threads of one torch thread each
         # instead of one of two (docs/performance.md)
         self.player_pool = player_pool(self.device) if tc.parallel_updates else None
@@ -302,9 +317,10 @@ class CoTraining:
 
     def _validate_rows(self, count: bool = True) -> list[dict]:
         tic = time.perf_counter()
+        pursuer, evader = self.validation_players["pursuer"], self.validation_players["evader"]
         with (self.pursuer.separate_memory(), self.evader.separate_memory(),
               autocast(self.device, self.config.evaluation.amp, "evaluation.amp")):  # the precision `peecctl eval` plays in
-            records = play_episodes(self.config, self.validation_seeds, self.pursuer, self.evader, deterministic=True,
+            records = play_episodes(self.config, self.validation_seeds, pursuer, evader, deterministic=True,
                                     pool=self.player_pool)
         self.phase_seconds["validation"] += time.perf_counter() - tic
         self.validations += count

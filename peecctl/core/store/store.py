@@ -387,14 +387,16 @@ class Store:
         device: str | None = None,
         retry_of: str | None = None,
         run_id: str | None = None,
+        extra_params: Mapping[str, Any] | None = None,
     ) -> str:
         """Record a new run as RUNNING (started now, heartbeat now) and return its id.
 
         ``config`` is the resolved config (a :class:`PEECConfig`, or the nested dict of
         ``config.to_dict``); it is stored whole, hashed, and flattened into params. ``seed``
         defaults to ``config.training.seed``. ``retry_of`` is the id of the run this one
-        repeats (lineage). The git commit, host, pid, library versions and the command line
-        are recorded from this process.
+        repeats (lineage). ``extra_params``: params beside the config's (dotted key -> JSON
+        value), e.g. the checkpoints of the stored players it trains against. The git commit,
+        host, pid, library versions and the command line are recorded from this process.
         """
         if not method or len(method) > 100:
             raise UsageError(f"method {method!r} must have 1 to 100 characters")
@@ -407,6 +409,7 @@ class Store:
             flat, digest = _flatten_nested(nested), tree_hash(nested)
         else:
             nested, flat, digest = {}, {}, None
+        flat = {**flat, **(extra_params or {})}
         run_id = run_id or new_run_id()
         name = name or (f"{method}-seed{seed}-{run_id[:6]}" if seed is not None else f"{method}-{run_id[:6]}")
         if retry_of is not None:

@@ -26,6 +26,8 @@ from peecctl.core.simulation.reference import reference_query, reference_steerin
 from peecctl.core.simulation.rules import observation_uniforms
 
 PLAYERS = ("pursuer", "evader")
+#: The hash seed of ``evaluation.query = sampled``: the same state draws the same query in every evaluation.
+SAMPLED_QUERY_SEED = 20_240_602
 
 #: The networks each module acts with, by module name: all that a policy checkpoint keeps.
 ACTING_NETWORKS = {"navigation": ("actor",), "query": ("policy",), "opponent_model": ("net",)}
@@ -181,6 +183,27 @@ class LearningPlayer:
         for name, module in self.modules.items():
             for net in self.acting_networks[name]:
                 getattr(module, net).load_state_dict(state[name][net])
+
+    def start_from(self, policy_state: dict, learner_state: dict | None = None) -> None:
+        """Start learning from another player: its acting networks (:meth:`policy_state_dict`), and,
+        given ``learner_state`` (that player's :meth:`state_dict` at the same point), every network
+        and optimiser its modules keep (critics and their targets, the PPO value network, Adam's
+        moments): a fine-tune. Without it each acting network's target copy (``<net>_target``) is
+        set to it and everything else stays freshly initialised. Counters, random streams, acting
+        memory and experience always start fresh (this run's warm-up and replay)."""
+        if learner_state is not None:
+            for name, module in self.modules.items():
+                for key, value in learner_state[name].items():
+                    part = getattr(module, key, None)
+                    if isinstance(part, (torch.nn.Module, torch.optim.Optimizer)):
+                        part.load_state_dict(value)
+        self.load_policy_state_dict(policy_state)
+        if learner_state is None:
+            for name, module in self.modules.items():
+                for net in self.acting_networks[name]:
+                    target = getattr(module, f"{net}_target", None)
+                    if target is not None:
+                        target.load_state_dict(getattr(module, net).state_dict())
 
     def load_state_dict(self, state: dict) -> None:
         for name, module in self.modules.items():
