@@ -12,6 +12,7 @@ from peecctl import __version__
 from peecctl.commands import ablate, config_cmd, eval_cmd, runs, sensitivity, simulate, transfer
 from peecctl.commands import crossplay as crossplay_cmd
 from peecctl.commands import db as db_cmd
+from peecctl.commands import exploit as exploit_cmd
 from peecctl.commands import panel as panel_cmd
 from peecctl.commands import report as report_cmd
 from peecctl.commands import train as train_cmd
@@ -76,6 +77,7 @@ app.command("train")(train_cmd.train)
 app.command("eval")(eval_cmd.evaluate_run)
 app.command("crossplay")(crossplay_cmd.crossplay)
 app.command("panel")(panel_cmd.panel)
+app.command("exploit")(exploit_cmd.exploit)
 app.add_typer(sensitivity.app, name="sensitivity")
 app.add_typer(ablate.app, name="ablate")
 app.command("export")(transfer.export)

@@ -77,6 +77,19 @@ TINY_TRAINING = [
 ]
 
 
+#: TINY_TRAINING as command-line options.
+TINY_SET = [a for s in TINY_TRAINING for a in ("--set", s)]
+
+
+def invoke_cli(*args):
+    """The peecctl CLI in-process, outside a test (module fixtures); returns click's Result."""
+    from typer.testing import CliRunner
+
+    from peecctl.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
 @pytest.fixture
 def tiny_config():
     from peecctl.core.foundation.config import load_config

@@ -20,21 +20,13 @@ from peecctl.core.foundation.config import PEECConfig, from_dict
 from peecctl.core.foundation.serialization import unpack
 from peecctl.core.store import Store
 from peecctl.core.store.checkpoints import load_checkpoint
-from tests.conftest import TINY_TRAINING
+from tests.conftest import TINY_SET, invoke_cli
 
-TINY = [a for s in TINY_TRAINING for a in ("--set", s)]
+TINY = TINY_SET
 EPISODES = 6
 SEED = 20240601
 KS = "0,40"
 SAME = ["seed", "outcome", "length", "queries", "pursuer_payoff", "evader_payoff", "steering_cost_pursuer"]
-
-
-def _invoke(*args):
-    from typer.testing import CliRunner
-
-    from peecctl.cli import app
-
-    return CliRunner().invoke(app, [str(a) for a in args])
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +38,7 @@ def trained(tmp_path_factory):
     db = folder / "runs.db"
     ids = []
     for method, extra in (("shadow", []), ("no-comm", ["--seed", 1])):
-        result = _invoke("--db", db, "train", method, *TINY, *extra, "--episodes", 4, "--experiment", "x", "--json")
+        result = invoke_cli("--db", db, "train", method, *TINY, *extra, "--episodes", 4, "--experiment", "x", "--json")
         assert result.exit_code == 0, result.output
         ids.append(json.loads(result.stdout)["run"])
     torch.set_num_threads(before)

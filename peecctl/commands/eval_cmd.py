@@ -54,9 +54,20 @@ def evaluate_run(
         runs = store.runs(experiment=experiment, status="FINISHED")
         if not len(runs):
             raise UsageError(f"experiment {experiment!r} has no FINISHED run; see `peecctl runs list`")
-        run_ids = runs["id"].tolist()
+        run_ids = [r for r in runs["id"] if _learner(store, r) == "both"]  # best responses: peecctl exploit
+        if len(run_ids) < len(runs):
+            typer.echo(f"note: {len(runs) - len(run_ids)} best-response run(s) left out (one learned player; "
+                       "`peecctl exploit` plays them against their frozen opponent)", err=True)
+        if not run_ids:
+            raise UsageError(f"experiment {experiment!r} holds only best responses: `peecctl exploit TARGET` evaluates "
+                             "them against their frozen opponent")
     else:
         run_ids = [store.resolve_run(run)]
+        learner = _learner(store, run_ids[0])
+        if learner != "both":
+            raise UsageError(f"run {run_ids[0]} is a best response (only its {learner} learned; the other player is an "
+                             "untrained placeholder): `peecctl exploit TARGET` plays it against its frozen opponent, "
+                             f"`peecctl panel {run_ids[0]}` against the reference players")
     summaries = []
     for run_id in run_ids:
         summary, metrics = _evaluate_one(store, run_id, episodes, eval_seed, set_ or (), checkpoint, device)
@@ -71,6 +82,14 @@ def evaluate_run(
         table = [{"run": s["run"], "method": s["method"], "seconds": s["seconds"],
                   **{name: s[name]["value"] for name in SUMMARY_METRICS}} for s in summaries]
         render(table, as_json=False, title=f"experiment {experiment} on {summaries[0]['eval_set']}")
+
+
+def _learner(store, run_id: str) -> str:
+    """``training.opponents.learner`` of a stored run (``both`` unless it is a best response)."""
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.runs import run_config
+
+    return run_config(store.run(run_id)).training.opponents.learner
 
 
 def _evaluate_one(store, run_id: str, episodes, eval_seed, overrides, checkpoint: str, device: str):

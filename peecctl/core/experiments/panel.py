@@ -102,11 +102,18 @@ class Entrant:
         return self.reference != ORACLE
 
 
+def learned_roles(run: StoredRun) -> tuple[str, ...]:
+    """The roles a run trained (a best response, ``training.opponents.learner``, trains one; its
+    other player is an untrained placeholder and enters no panel)."""
+    learner = run.config.training.opponents.learner
+    return (PURSUER, EVADER) if learner == "both" else (learner,)
+
+
 def panel_entrants(runs: Sequence[StoredRun], ks: Sequence[int] = REFERENCE_KS) -> tuple[list[Entrant], list[Entrant]]:
     """(pursuers, evaders): the runs' learned players first, then the reference players."""
-    pursuers = [Entrant(PURSUER, r.label, run=r) for r in runs]
+    pursuers = [Entrant(PURSUER, r.label, run=r) for r in runs if PURSUER in learned_roles(r)]
     pursuers += [Entrant(PURSUER, reference_label(n), reference=n) for n in reference_pursuer_names(ks)]
-    evaders = [Entrant(EVADER, r.label, run=r) for r in runs]
+    evaders = [Entrant(EVADER, r.label, run=r) for r in runs if EVADER in learned_roles(r)]
     evaders += [Entrant(EVADER, reference_label(n), reference=n) for n in REFERENCE_EVADERS]
     return pursuers, evaders
 
@@ -212,15 +219,16 @@ class Panel:
     notes: list[str] = field(default_factory=list)
 
     def cell(self, row: int, column: int) -> Cell:
-        return self.cells[row * len(self.evaders) + column]
+        return next(c for c in self.cells if c.row == row and c.column == column)
 
 
 def collect_panel(store, runs: Sequence[StoredRun], *, ks: Sequence[int] = REFERENCE_KS, episodes: int,
                   eval_seed: int, checkpoint: str = "latest", force: bool = False, device: str = "cpu",
                   prepare: Callable[[PEECConfig], None] | None = None,
-                  announce: Callable[[str], None] | None = None) -> Panel:
-    """Every cell's records: read from the store when stored (unless ``force``), else played and
-    stored under the learned player's run. The run's own pair is played by
+                  announce: Callable[[str], None] | None = None,
+                  only: Callable[[Entrant, Entrant], bool] | None = None) -> Panel:
+    """Every cell's records (``only(pursuer, evader)``: the cells it accepts): read from the store when
+    stored (unless ``force``), else played and stored under the learned player's run. The run's own pair is played by
     :func:`peecctl.core.experiments.evaluation.evaluate`, exactly as ``peecctl eval``; two runs' players by
     cross-play's :func:`play_pair`; a reference player's cell by :func:`play_with_reference`."""
     if episodes < 1:
@@ -247,6 +255,8 @@ def collect_panel(store, runs: Sequence[StoredRun], *, ks: Sequence[int] = REFER
     cells: list[Cell] = []
     for i, pursuer in enumerate(pursuers):
         for j, evader in enumerate(evaders):
+            if only is not None and not only(pursuer, evader):
+                continue
             where = cell_set_id(pursuer, evader, episodes, eval_seed, checkpoint)
             if where is None:  # reference against reference: no network, played every time
                 config = runs[0].config

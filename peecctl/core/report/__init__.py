@@ -40,11 +40,12 @@ One module per part:
 ``dynamics``    learning phases (change points) and cumulative training rewards
 ``seeds``       across seeds: IQM and stratified bootstrap interval per configuration
 ``panel``       against reference players: each run's stored ``peecctl panel`` cells and verdicts
+``exploitability`` each run's stored best responses (``peecctl exploit``), analysed as it does
 ``ablation``    the ablation view: configurations pooled, their tables and pairwise tests
 ``figures``     every figure of the report (Agg canvas)
 ``cells``       markdown rows, number formats and JSON values the parts share
 ``output``      where a page and its figures go, writing them (every ``--out``)
-``*_page``      the pages of ``peecctl panel``, ``crossplay`` and ``sensitivity`` (``--out``, ``--json``)
+``*_page``      the pages of ``peecctl panel``, ``crossplay``, ``exploit`` and ``sensitivity`` (``--out``, ``--json``)
 ``build``       :func:`build_report`: the store -> a :class:`Report`
 ``markdown``    the sections in order (``SECTIONS``), :func:`render_markdown`, :func:`write_report`
 ``json``        :func:`report_json`: Table 1's numbers, then one key per part (``JSON_PARTS``)

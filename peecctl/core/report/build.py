@@ -13,6 +13,7 @@ from peecctl.core.foundation.errors import UsageError
 from peecctl.core.report.ablation import ablation_summary
 from peecctl.core.report.data import Model, Report
 from peecctl.core.report.dynamics import training_dynamics, validation_curves
+from peecctl.core.report.exploitability import exploitability
 from peecctl.core.report.panel import reference_panels
 from peecctl.core.report.seeds import configurations, seed_summary
 from peecctl.core.report.selection import choose_eval_set, eval_set_summary, resolve_reference
@@ -145,5 +146,5 @@ def build_report(
         sentences=summary_sentences(comparison, metrics, [m.label for m in models], ref.label, alpha),
         curves=curves, episodes=episodes, eval_set=common_set, notes=notes, source=display_url(store.url),
         title=title, alpha=alpha, ablation=ablation, dynamics=dynamics, seeds=seeds,
-        panels=reference_panels(store, models),
+        panels=reference_panels(store, models), exploitability=exploitability(store, models),
     )

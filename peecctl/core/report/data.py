@@ -13,6 +13,7 @@ from peecctl.core.analysis.stats import ALPHA
 if TYPE_CHECKING:
     from peecctl.core.report.ablation import AblationSummary
     from peecctl.core.report.dynamics import Dynamics
+    from peecctl.core.report.exploitability import Exploitability
     from peecctl.core.report.panel import ReferencePanels
     from peecctl.core.report.seeds import SeedSummary
 
@@ -62,6 +63,7 @@ class Report:
         title: the report's heading.
         alpha: FDR level of the significance marks.
         panels: each run's stored reference panel (``peecctl panel``), or the runs without one.
+        exploitability: each run's stored best responses (``peecctl exploit``), or the runs without.
     """
 
     models: list[Model]
@@ -80,3 +82,4 @@ class Report:
     dynamics: Dynamics | None = None
     seeds: SeedSummary | None = None
     panels: ReferencePanels | None = None
+    exploitability: Exploitability | None = None

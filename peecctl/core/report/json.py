@@ -11,6 +11,7 @@ from peecctl.core.report.ablation import ablation_json
 from peecctl.core.report.cells import plain
 from peecctl.core.report.data import Report
 from peecctl.core.report.dynamics import dynamics_json
+from peecctl.core.report.exploitability import exploitability_json
 from peecctl.core.report.figures import (
     ABLATION_FIGURE,
     CURVES_FIGURE,
@@ -28,6 +29,7 @@ JSON_PARTS: tuple[tuple[str, Callable[[Report], Any]], ...] = (
     ("dynamics", dynamics_json),
     ("seeds", seeds_json),
     ("panel", panels_json),
+    ("exploitability", exploitability_json),
 )
 
 

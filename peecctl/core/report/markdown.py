@@ -10,6 +10,7 @@ from peecctl.core.report.ablation import ablation_section
 from peecctl.core.report.cells import table_row
 from peecctl.core.report.data import Report
 from peecctl.core.report.dynamics import dynamics_lines
+from peecctl.core.report.exploitability import exploitability_section
 from peecctl.core.report.figures import (
     ABLATION_FIGURE,
     CURVES_FIGURE,
@@ -81,6 +82,7 @@ SECTIONS: tuple[Section, ...] = (
     significance_section,
     summary_section,
     panel_section,
+    exploitability_section,
     seeds_section,
     dynamics_lines,
     trajectories_lines,
