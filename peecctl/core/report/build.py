@@ -8,7 +8,12 @@ from dataclasses import replace
 from peecctl.core.analysis.metrics import compute_metrics
 from peecctl.core.analysis.stats import ALPHA, N_BOOT, compare_models
 from peecctl.core.experiments.ablation import detect_ablation
-from peecctl.core.experiments.runs import ablation_labels, flat_params, game_size, model_labels
+from peecctl.core.experiments.runs import (
+    ablation_labels,
+    flat_params,
+    game_size,
+    model_labels,
+)
 from peecctl.core.foundation.errors import UsageError
 from peecctl.core.report.ablation import ablation_summary
 from peecctl.core.report.data import Model, Report
@@ -19,6 +24,18 @@ from peecctl.core.report.seeds import configurations, seed_summary
 from peecctl.core.report.selection import choose_eval_set, eval_set_summary, resolve_reference
 from peecctl.core.report.table1 import summary_sentences
 from peecctl.core.store.engine import display_url
+
+
+def _how_to_evaluate(store, record) -> str:
+    """The command that gives a run episodes: ``peecctl eval``, or for a best response (one learned
+    player, whose games against its frozen opponent may be stored under that opponent's run) the
+    target's report and ``peecctl panel``."""
+    config = record.get("config") if isinstance(record.get("config"), dict) else {}
+    learner = config.get("training", {}).get("opponents", {}).get("learner", "both")
+    if learner == "both":
+        return f"evaluate it first: `peecctl eval {record['id']}{store.db_hint}`"
+    return (f"it is a best response (only its {learner} learned): its target's report shows it (Exploitability), "
+            f"`peecctl panel {record['id']}{store.db_hint}` plays it against the reference players")
 
 
 def build_report(
@@ -70,7 +87,7 @@ def build_report(
             if eval_set not in sets[record["id"]]["eval_set"].tolist():
                 raise UsageError(
                     f"run {record['id']} ({record['name']}) has no episodes in evaluation set {eval_set!r}; "
-                    f"evaluate it first: `peecctl eval {record['id']}{store.db_hint}`"
+                    + _how_to_evaluate(store, record)
                 )
             chosen[record["id"]] = eval_set
     else:
@@ -79,8 +96,7 @@ def build_report(
             picked = choose_eval_set(sets[record["id"]])
             if picked is None:
                 raise UsageError(
-                    f"run {record['id']} ({record['name']}) has no evaluation episodes; "
-                    f"evaluate it first: `peecctl eval {record['id']}{store.db_hint}`"
+                    f"run {record['id']} ({record['name']}) has no evaluation episodes; " + _how_to_evaluate(store, record)
                 )
             chosen[record["id"]] = picked
     used = list(dict.fromkeys(chosen.values()))
