@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from peecctl.core.experiments.evaluation import SAMPLED_QUERY_SEED, evaluate
+from peecctl.core.experiments.evaluation import evaluate
+from peecctl.core.learning.agents.player import SAMPLED_QUERY_SEED
 from peecctl.core.learning.methods import build_players
 from peecctl.core.simulation.mediator import OBSERVATION_DIM
 from peecctl.core.simulation.rules import observation_uniforms

@@ -28,8 +28,8 @@ from peecctl.core.foundation.errors import UsageError
 from peecctl.core.foundation.seeding import EVALUATION, episode_seeds
 from peecctl.core.foundation.serialization import unpack
 from peecctl.core.learning.agents.networks import autocast
-from peecctl.core.learning.agents.player import SAMPLED_QUERY_SEED, LearningPlayer
-from peecctl.core.learning.methods import build_players
+from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.methods import policy_players
 from peecctl.core.simulation.rollout import play_episodes
 from peecctl.core.store.checkpoints import load_checkpoint
 
@@ -91,16 +91,9 @@ def evaluation_seeds(eval_seed: int, episodes: int) -> np.ndarray:
 
 def load_players(run_config: PEECConfig, policy_state: dict, device="cpu", query: str | None = None,
                  ) -> dict[str, LearningPlayer]:
-    """The run's pursuer (of its method) and evader, with the weights of a policy checkpoint.
-    A random-communication pursuer draws its queries from the same fixed seed every time;
-    ``query`` (default: the config's ``evaluation.query``) ``"sampled"`` makes a Bernoulli query
-    policy sample its queries likewise."""
-    players = build_players(run_config, device, seed=0, lanes=1, learning=False)
-    for role, player in players.items():
-        player.load_policy_state_dict(policy_state["players"][role])
-        if (query or run_config.evaluation.query) == "sampled":
-            player.query_sampling_seed = SAMPLED_QUERY_SEED
-    return players
+    """The run's pursuer and evader with the weights of a policy checkpoint, one lane
+    (:func:`peecctl.core.learning.methods.policy_players`)."""
+    return policy_players(run_config, policy_state["players"], device, query=query)
 
 
 @torch.no_grad()

@@ -13,7 +13,7 @@ from importlib import import_module
 
 from peecctl.core.foundation.config import METHOD_NAMES, PEECConfig
 from peecctl.core.learning.agents.networks import learner_seeds
-from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.agents.player import SAMPLED_QUERY_SEED, LearningPlayer
 from peecctl.core.learning.agents.shadow import ShadowPlayer
 from peecctl.core.simulation.rules import (
     NoCommunication,
@@ -62,6 +62,22 @@ def build_players(config: PEECConfig, device="cpu", seed: int = 0, lanes: int = 
     pursuer_seed, evader_seed = learner_seeds(seed, 2)
     return {"pursuer": build_pursuer(config, device, pursuer_seed, lanes, learning),
             "evader": ShadowPlayer("evader", config, device, evader_seed, lanes, learning=learning)}
+
+
+def policy_players(config: PEECConfig, states: dict, device="cpu", lanes: int = 1,
+                   query: str | None = None) -> dict[str, LearningPlayer]:
+    """A run's players acting with the weights of a policy checkpoint: ``states`` role -> that
+    role's policy state (a checkpoint's ``"players"``), the players of those roles returned. A
+    random-communication pursuer draws its queries from the same fixed seed every time; ``query``
+    (default: the config's ``evaluation.query``) ``"sampled"`` makes a Bernoulli query policy
+    sample its queries likewise."""
+    players = {role: p for role, p in build_players(config, device, seed=0, lanes=lanes, learning=False).items()
+               if role in states}
+    for role, player in players.items():
+        player.load_policy_state_dict(states[role])
+        if (query or config.evaluation.query) == "sampled":
+            player.query_sampling_seed = SAMPLED_QUERY_SEED
+    return players
 
 
 def method_label(config: PEECConfig) -> str:

@@ -136,7 +136,9 @@ class LaneMix:
                        for mode, players in self.others.items()
                        for lanes, player in zip(shares(modes == mode, len(players)), players, strict=True)
                        if lanes.any()]
-        self._own = LaneSubset.of(np.flatnonzero(~np.isin(modes, list(self.others))), count)  # the learner's lanes
+        own = np.flatnonzero(~np.isin(modes, list(self.others)))  # the learner's lanes
+        self._learner_plays = len(own) > 0  # none: a single learner's other player, never computed
+        self._own = LaneSubset.of(own, count)
 
     def _players(self):
         return [self.learner, *(player for players in self.others.values() for player in players)]
@@ -153,8 +155,10 @@ class LaneMix:
         raise NotImplementedError("a training LaneMix keeps every lane")
 
     def estimate(self, inputs: dict) -> OpponentEstimate | None:
-        with _on_lanes(self.learner, self._own):
-            own = self.learner.estimate(inputs)
+        own = None
+        if self._learner_plays:
+            with _on_lanes(self.learner, self._own):
+                own = self.learner.estimate(inputs)
         if not self._lanes:
             return own
         fallback = OpponentEstimate(inputs["last_observed"][:, :2], np.zeros(len(self.modes)))  # no opponent model
@@ -167,8 +171,12 @@ class LaneMix:
         return OpponentEstimate(position, sigma)
 
     def act(self, obs: np.ndarray, deterministic: bool):
-        with _on_lanes(self.learner, self._own):
-            out = self.learner.act(obs, deterministic)
+        if self._learner_plays:
+            with _on_lanes(self.learner, self._own):
+                out = self.learner.act(obs, deterministic)
+        else:  # every lane is another player's: they fill all of it
+            steer = np.zeros(len(self.modes), dtype=np.float32)
+            out = (steer, np.zeros(len(self.modes), dtype=np.int64)) if self.role == "pursuer" else steer
         for lanes, player, subset in self._lanes:
             with _on_lanes(player, subset):
                 theirs = player.act(obs, True)

@@ -24,8 +24,7 @@ from typing import Any
 from peecctl.core.foundation.config import PEECConfig, from_dict
 from peecctl.core.foundation.errors import UsageError
 from peecctl.core.learning.agents.networks import autocast
-from peecctl.core.learning.agents.player import SAMPLED_QUERY_SEED
-from peecctl.core.learning.methods import build_players, method_label
+from peecctl.core.learning.methods import method_label, policy_players
 
 PREFIX = "run:"
 
@@ -127,10 +126,9 @@ class FrozenPlayer:
     def __init__(self, player: StoredPlayer, device, lanes: int, amp: str):
         config = stored_config(player)
         self.stored, self.device, self.amp = player, device, amp
-        self.player = build_players(config, device, seed=0, lanes=lanes, learning=False)[player.role]
-        self.player.load_policy_state_dict(player.policy)
-        if player.role == "pursuer" and config.evaluation.query == "sampled":
-            self.player.query_sampling_seed = SAMPLED_QUERY_SEED
+        # as `peecctl eval` loads it (an evader always greedy, as cross-play plays one)
+        query = None if player.role == "pursuer" else "greedy"
+        self.player = policy_players(config, {player.role: player.policy}, device, lanes, query)[player.role]
         self.features = self.player.features
 
     def begin(self, lanes: int) -> None:

@@ -139,6 +139,8 @@ class CoTraining:
         self.opponents = Opponents(config, self.players, lanes, seed=tc.seed, device=self.device,
                                    stored=stored) if uses_others(config) else None
         self.acting = self.players if self.opponents is None else self.opponents.players
+        # who learns (training.opponents.learner): the other player of a single learner is never computed nor fed
+        self.learning = ("pursuer", "evader") if tc.opponents.learner == "both" else (tc.opponents.learner,)
         # what validation plays: the two learners, or a single learner against its first reference opponent
         self.validation_players = dict(self.players)
         if tc.opponents.learner != "both":
@@ -253,18 +255,23 @@ class CoTraining:
         # a learner learns from the lanes it plays in (all of them unless training.opponents says otherwise)
         valid_p = valid if self.opponents is None else valid & self.opponents.learns("pursuer")
         valid_e = valid if self.opponents is None else valid & self.opponents.learns("evader")
-        self.pursuer.record_opponent(self.game.evader_xy, info.observed, valid_p)
-        self.evader.record_opponent(self.game.pursuer_xy, info.observed, valid_e)
+        learning = self.learning
+        if "pursuer" in learning:
+            self.pursuer.record_opponent(self.game.evader_xy, info.observed, valid_p)
+        if "evader" in learning:
+            self.evader.record_opponent(self.game.pursuer_xy, info.observed, valid_e)
         errors = [None, None]
         if errors_before is not None:
             after = self._estimate_errors(step.next_obs_pursuer, step.next_obs_evader)
             errors = [(errors_before[i], after[i]) for i in range(2)]
         reward_p = self._learner_reward("pursuer", info.reward_pursuer, d_before, info, errors[0])
         reward_e = self._learner_reward("evader", info.reward_evader, d_before, info, errors[1])
-        self.pursuer.observe(obs_p, step.steer_pursuer, step.query, reward_p, step.next_obs_pursuer,
-                             info.terminated, info.truncated, starts, valid_p)
-        self.evader.observe(obs_e, step.steer_evader, None, reward_e, step.next_obs_evader,
-                            info.terminated, info.truncated, starts, valid_e)
+        if "pursuer" in learning:
+            self.pursuer.observe(obs_p, step.steer_pursuer, step.query, reward_p, step.next_obs_pursuer,
+                                 info.terminated, info.truncated, starts, valid_p)
+        if "evader" in learning:
+            self.evader.observe(obs_e, step.steer_evader, None, reward_e, step.next_obs_evader,
+                                info.terminated, info.truncated, starts, valid_e)
 
         self.transitions += int(valid.sum())
         self.payoff[0] += info.reward_pursuer
@@ -282,13 +289,15 @@ class CoTraining:
             self.obs = (step.next_obs_pursuer, step.next_obs_evader)
         learn = time.perf_counter()
         self.phase_seconds["experience"] += learn - toc
+        learners = [(role, player, obs) for (role, player), obs in zip(self.players.items(), self.obs, strict=True)
+                    if role in learning]
         if self.player_pool is None:
-            done = [player.learn(obs) for player, obs in zip(self.players.values(), self.obs, strict=True)]
+            done = [player.learn(obs) for _, player, obs in learners]
         else:  # the players' updates share nothing: each on its own core, every op single-threaded
             futures = [self.player_pool.submit(player.learn, obs, self.player_pool)  # PPO's halves on it too
-                       for player, obs in zip(self.players.values(), self.obs, strict=True)]
+                       for _, player, obs in learners]
             done = [future.result() for future in futures]
-        for role, updates in zip(self.players, done, strict=True):
+        for (role, _, _), updates in zip(learners, done, strict=True):
             for module, losses in updates:
                 self._record(role, module, losses)
         self.phase_seconds["learning"] += time.perf_counter() - learn
