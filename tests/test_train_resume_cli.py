@@ -99,14 +99,34 @@ def test_train_resume_right_after_sigkill_finishes_as_the_uninterrupted_run(cli,
     assert store.metrics(run_id, key="validation/P_win")["episode"].tolist() == [0, 4]
     beat = record["heartbeat_at"].isoformat(timespec="seconds")
 
+    # its latest checkpoint moves on when it resumes: evaluating "latest" is refused while RUNNING ...
+    refused = cli("--db", killed_db, "eval", "k1")
+    assert refused.exit_code == 2 and refused.stdout == ""
+    assert refused.stderr == (f"Error: run {run_id} (k1) is still RUNNING and its latest checkpoint moves on: wait "
+                              "until it has ended (`peecctl runs list`), or name one with --checkpoint N\n")
+    assert cli("--db", killed_db, "panel", "k1").exit_code == 2
+    # ... and the sets that played it (as `peecctl eval` and cross-play store them while it is stopped)
+    # are dropped when it trains on; sets of a named checkpoint stay
+    other = store.create_run("shadow", name="other")
+    store.end_run(other, "FINISHED")
+    kept = [(run_id, "heldout-n1-s1+checkpoint=4"), (other, f"crossplay-n1-s1+evader={run_id}+evader_checkpoint=4"),
+            (other, "heldout-n1-s1")]
+    stale = [(run_id, "heldout-n1-s1"), (other, f"crossplay-n1-s1+evader={run_id}")]
+    for owner, eval_set in kept + stale:
+        store.add_episodes(owner, eval_set, [{"outcome": "capture", "seed": 1}])
+
     resumed = cli("--db", killed_db, "train", "--resume", "k1")
     assert resumed.exit_code == 0, resumed.output
+    assert ("peecctl: 2 stored evaluation set(s) of its latest checkpoint dropped (it trains on; evaluate it again "
+            "when it has ended)") in resumed.stderr.splitlines()
+    left = store.all_eval_sets()
+    assert sorted(zip(left["run_id"], left["eval_set"], strict=True)) == sorted(kept)
     note = (f"peecctl: run {run_id} (k1) was RUNNING, but its process {child.pid} on {HOST} is gone "
             f"(last heartbeat {beat} UTC): marked it FAILED; resuming it")
     assert resumed.stderr.splitlines().count(note) == 1, resumed.stderr
     record = store.run(run_id)
     assert (record["status"], record["error"], record["pid"]) == ("FINISHED", None, os.getpid())
-    assert store.runs()["id"].tolist() == [run_id]  # the same run, continued
+    assert sorted(store.runs()["id"]) == sorted([run_id, other])  # the same run, continued
     whole = Store(whole_db)
     got, want = _curve(store, run_id), _curve(whole, whole.runs()["id"].iloc[0])
     assert got["episode"].max() == 8 and set(got["key"]) >= {"validation/P_win", "train/pursuer/navigation/critic_loss"}

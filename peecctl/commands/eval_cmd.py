@@ -98,8 +98,10 @@ def _evaluate_one(store, run_id: str, episodes, eval_seed, overrides, checkpoint
     from peecctl.core.analysis.metrics import compute_metrics
     from peecctl.core.experiments.evalsets import EvalSetId
     from peecctl.core.experiments.evaluation import choose_checkpoint, evaluate, stored_policy
+    from peecctl.core.experiments.runs import check_settled
     from peecctl.core.learning.methods import method_label
 
+    check_settled(store.run(run_id), checkpoint)
     checkpoints = store.artifacts(run_id, kind="checkpoint")
     step = choose_checkpoint(checkpoints, store.metrics(run_id, key="validation/P_win"), checkpoint)
     config, state = stored_policy(store, run_id, step)

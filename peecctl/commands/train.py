@@ -125,6 +125,7 @@ def _train_one(store, cfg: PEECConfig | None, *, name: str | None = None, experi
                device: str = "cpu", as_json: bool = False, resume: str | None = None) -> dict:
     """Train one run (or continue ``resume``) with a progress bar; returns its summary."""
     # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.runs import drop_latest_sets
     from peecctl.core.experiments.stored_players import (
         check_recorded,
         resolve_stored_players,
@@ -151,6 +152,10 @@ def _train_one(store, cfg: PEECConfig | None, *, name: str | None = None, experi
         state = store.load_resume_state(run_id)
         trainer.load_state_dict(unpack(state))
         store.delete_metrics_after(run_id, episode=trainer.episodes_done)
+        dropped = drop_latest_sets(store, run_id)
+        if dropped:
+            typer.echo(f"peecctl: {dropped} stored evaluation set(s) of its latest checkpoint dropped (it trains on; "
+                       "evaluate it again when it has ended)", err=True)
         recorder = store.resume_run(run_id, device=device)
     else:
         set_threads(cfg)

@@ -171,6 +171,13 @@ class EvalSetId:
         return (self.kind == "heldout" and not self.changes_game and self.override_value("evaluation.query") is None
                 and self.pursuer is None and self.evader is None and self.checkpoint is None)
 
+    def plays_latest_of(self, run_id: str, owner: str) -> bool:
+        """True when this set, stored under run ``owner``, played run ``run_id``'s latest checkpoint:
+        its own player at the latest (``owner == run_id``, no checkpoint part) or, in cross-play,
+        ``run_id``'s latest evader. Such a set goes stale when that run trains on."""
+        return ((owner == run_id and self.checkpoint is None)
+                or (self.evader == run_id and self.evader_checkpoint is None))
+
     @property
     def query(self) -> str:
         """How the set's queries were decided: ``greedy`` unless ``evaluation.query`` says otherwise."""

@@ -12,12 +12,14 @@ import pandas as pd
 
 from peecctl.core.analysis.metrics import UNDEFINED
 from peecctl.core.experiments.ablation import DetectedAblation, detect_ablation
+from peecctl.core.experiments.evalsets import EvalSetId
 from peecctl.core.experiments.evaluation import choose_checkpoint
 from peecctl.core.foundation.config import GameConfig, PEECConfig, from_stored
 from peecctl.core.foundation.errors import UsageError
 from peecctl.core.foundation.serialization import unpack
 from peecctl.core.learning.methods import method_label
 from peecctl.core.store.checkpoints import load_checkpoint
+from peecctl.core.store.models import RunStatus
 
 #: A label shows at most this many differing config params; more, and the run name is used.
 MAX_LABEL_PARAMS = 2
@@ -199,6 +201,14 @@ def check_same_game(records: Sequence[Mapping], command: str) -> None:
                              "needs the same game and rewards for every run; select other runs")
 
 
+def check_settled(record: Mapping[str, Any], checkpoint: str | None) -> None:
+    """Refuse to play the latest checkpoint of a RUNNING run: it moves on while the records are
+    stored, and the stored set (named "latest") would describe a checkpoint that is gone."""
+    if checkpoint == "latest" and record["status"] == RunStatus.RUNNING.value:
+        raise UsageError(f"run {record['id']} ({record['name']}) is still RUNNING and its latest checkpoint moves on: "
+                         "wait until it has ended (`peecctl runs list`), or name one with --checkpoint N")
+
+
 def stored_runs(store, run_ids: Sequence[str], checkpoint: str | None = "latest", *,
                 same_game_for: str | None = None) -> list[StoredRun]:
     """The runs with their labels (:func:`run_labels`: ablation configurations, else methods), their
@@ -217,6 +227,7 @@ def stored_runs(store, run_ids: Sequence[str], checkpoint: str | None = "latest"
     out = []
     for record, config, label, row in zip(records, configs, labels, rows, strict=True):
         step = None
+        check_settled(record, checkpoint)
         if checkpoint is not None:
             try:
                 step = choose_checkpoint(store.artifacts(record["id"], kind="checkpoint"),
@@ -228,6 +239,26 @@ def stored_runs(store, run_ids: Sequence[str], checkpoint: str | None = "latest"
 
 
 # -- stored episode sets ---------------------------------------------------------------------------
+
+
+def latest_sets(store, run_id: str) -> list[tuple[str, str]]:
+    """The stored (owner run, eval set) pairs that played ``run_id``'s latest checkpoint
+    (:meth:`EvalSetId.plays_latest_of`): its own sets without a checkpoint part, and other runs'
+    cross-play sets against its latest evader. Ids of another format are left out."""
+    out = []
+    for owner, eval_set in store.all_eval_sets()[["run_id", "eval_set"]].itertuples(index=False):
+        ident = EvalSetId.read(eval_set)
+        if ident is not None and ident.plays_latest_of(run_id, owner):
+            out.append((owner, eval_set))
+    return out
+
+
+def drop_latest_sets(store, run_id: str) -> int:
+    """Delete the sets of :func:`latest_sets` (the run is about to train on: they would describe a
+    checkpoint that is no longer its latest); returns how many sets were deleted."""
+    sets = latest_sets(store, run_id)
+    store.delete_eval_sets(sets)
+    return len(sets)
 
 
 class RecordCache:

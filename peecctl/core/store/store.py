@@ -955,6 +955,25 @@ class Store:
         )
         return _typed(pd.DataFrame(self._read(stmt), columns=["eval_set", "episodes"]), ints=["episodes"])
 
+    def all_eval_sets(self) -> pd.DataFrame:
+        """Every run's evaluation sets: columns run_id, eval_set, episodes, ordered by run and set."""
+        stmt = (
+            sa.select(Episode.run_id, Episode.eval_set, sa.func.count().label("episodes"))
+            .group_by(Episode.run_id, Episode.eval_set).order_by(Episode.run_id, Episode.eval_set)
+        )
+        return _typed(pd.DataFrame(self._read(stmt), columns=["run_id", "eval_set", "episodes"]), ints=["episodes"])
+
+    def delete_eval_sets(self, sets: Iterable[tuple[str, str]]) -> int:
+        """Delete the episode records of each (run id, eval set) in ``sets``, in one transaction;
+        returns how many records were deleted."""
+        pairs = [(str(run_id), str(eval_set)) for run_id, eval_set in sets]
+
+        def write(session: Session) -> int:
+            return sum(session.execute(sa.delete(Episode).where(Episode.run_id == run_id, Episode.eval_set == eval_set)
+                                       ).rowcount for run_id, eval_set in pairs)
+
+        return self._write(write) if pairs else 0
+
     # -- artifacts ------------------------------------------------------------------------
 
     def add_artifact(
