@@ -78,3 +78,28 @@ def test_every_learned_pursuer_acts_in_bf16_and_fp32_evaluation(tiny_config, met
     for overrides in ([], ["evaluation.amp=off"]):
         _, records = evaluate(config, state, episodes=4, overrides=overrides)
         assert len(records) == 4 and records["length"].min() >= 1
+
+
+@pytest.mark.parametrize("method", [m for m in METHOD_NAMES if m in LEARNED_BASELINES or m == "shadow"])
+def test_a_player_that_only_acts_builds_no_optimiser_and_acts_as_the_learner(tiny_config, method):
+    """learning=False (evaluation, frozen and past players): no optimiser (the first one a process
+    builds costs seconds), the same acting networks and actions as the learner of the same seed."""
+    import numpy as np
+    import torch
+
+    from peecctl.core.learning.methods import build_players
+
+    config = tiny_config(f"method.name={method}")
+    acting, learning = build_players(config, learning=False), build_players(config, learning=True)
+    for role in ("pursuer", "evader"):
+        obs = np.random.default_rng(0).uniform(0, 1, (3, acting[role].obs_dim)).astype(np.float32)
+        optimisers = [(name, key) for name, module in acting[role].modules.items() for key, value in vars(module).items()
+                      if isinstance(value, torch.optim.Optimizer)]
+        assert optimisers == [], optimisers
+        assert any(isinstance(v, torch.optim.Optimizer) for m in learning[role].modules.values() for v in vars(m).values())
+        a, b = acting[role].policy_state_dict(), learning[role].policy_state_dict()
+        assert all(torch.equal(a[m][n][k], b[m][n][k]) for m in a for n in a[m] for k in a[m][n])
+        for player in (acting[role], learning[role]):
+            player.begin(3)
+        got, want = acting[role].act(obs, deterministic=True), learning[role].act(obs, deterministic=True)
+        assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(np.atleast_1d(got), np.atleast_1d(want), strict=True))

@@ -134,11 +134,13 @@ class HyARLearner(RecurrentTD3):
     samplings (TD3's sequences, the VAE's transitions).
     """
 
-    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1):
+    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
+                 learning: bool = True):
         td3_seed, _, vae_seed, vae_rng_seed, vae_noise_seed = learner_seeds(seed, 5)
         hy = config.hyar
         # TD3 acts in the latent action space: (e_hat, z_hat), embedding_dim + latent_dim wide
-        super().__init__(obs_dim, config, device, seed=td3_seed, lanes=lanes, action_dim=hy.embedding_dim + hy.latent_dim)
+        super().__init__(obs_dim, config, device, seed=td3_seed, lanes=lanes, action_dim=hy.embedding_dim + hy.latent_dim,
+                         learning=learning)
         self.hyar_cfg = hy
         self.embedding_dim, self.latent_dim = hy.embedding_dim, hy.latent_dim
         self.latent_action_dim = hy.embedding_dim + hy.latent_dim
@@ -146,7 +148,7 @@ class HyARLearner(RecurrentTD3):
         self.vae = build_seeded(
             vae_seed, lambda: HybridActionVAE(obs_dim, hy.embedding_dim, hy.latent_dim, hy.vae_hidden_dim)
         ).to(self.device)
-        self.vae_optimizer = adam(self.vae.parameters(), lr=config.lr)  # the VAE and the embedding table
+        self.vae_optimizer = adam(self.vae.parameters(), lr=config.lr) if learning else None  # the VAE and its table
         self.vae_rng = np.random.default_rng(vae_rng_seed)  # the VAE's replay sampling
         self.vae_noise = torch.Generator(device=self.device).manual_seed(vae_noise_seed)  # reparametrisation
         self.vae_updates = 0
@@ -308,8 +310,8 @@ class HyARPlayer(LearningPlayer):
         if role != "pursuer":
             raise ValueError(f"HyAR is a pursuer method; role must be 'pursuer', not {role!r}")
         hyar_seed, model_seed = learner_seeds(seed, 2)
-        super().__init__(role, config, device, model_seed, lanes)
-        self.hyar = HyARLearner(self.obs_dim, self.agent, device, seed=hyar_seed, lanes=lanes)
+        super().__init__(role, config, device, model_seed, lanes, learning)
+        self.hyar = HyARLearner(self.obs_dim, self.agent, device, seed=hyar_seed, lanes=lanes, learning=learning)
         self.replay = None
         if learning:
             self.replay = SequenceReplay(lanes, self.obs_dim, self.agent.replay_size,

@@ -176,7 +176,7 @@ class MultiHeadPPO(RecurrentPPO):
     """
 
     def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
-                 reference=None):
+                 reference=None, learning: bool = True):
         self.obs_dim, self.config, self.cfg, self.mh = obs_dim, config, config.ppo, config.mhppo
         self.reference = reference  # obs -> q_ref of the query head: the target of ppo.imitation
         if self.mh.ratio not in RATIOS:
@@ -192,7 +192,8 @@ class MultiHeadPPO(RecurrentPPO):
         self.policy = policy.to(self.device)
         self.value_net = value_net.to(self.device)
         # One Adam over both networks, as RecurrentPPO (per-parameter, so the same as one each).
-        self.optimizer = adam([*self.policy.parameters(), *self.value_net.parameters()], lr=config.ppo.lr)
+        params = [*self.policy.parameters(), *self.value_net.parameters()]
+        self.optimizer = adam(params, lr=config.ppo.lr) if learning else None
         self.rng = np.random.default_rng(rng_seed)  # sampled actions and minibatch order
         self.updates = 0
         self.hidden = self._zero_hidden(lanes)  # (policy, value) acting memory
@@ -300,9 +301,9 @@ class MultiHeadPPOPlayer(LearningPlayer):
         if role != "pursuer":
             raise ValueError(f"MultiHead PPO is a pursuer, not {role!r}")
         learner_seed, model_seed = learner_seeds(seed, 2)
-        super().__init__(role, config, device, model_seed, lanes)
+        super().__init__(role, config, device, model_seed, lanes, learning)
         self.mhppo = MultiHeadPPO(self.obs_dim, self.agent, device, seed=learner_seed, lanes=lanes,
-                                  reference=self.reference_query)
+                                  reference=self.reference_query, learning=learning)
         self.rollout = self.mhppo.new_rollout() if learning else None
         self._last_act = None  # (q, pre_steer, logp_q, logp_u, value) of the last sampled act
 

@@ -38,7 +38,7 @@ Public API (B lanes, T = ``opponent_model.sequence_length``):
 
 | call | shapes |
 |---|---|
-| ``OpponentModel(config: AgentConfig, game: GameConfig, device="cpu", seed=0, lanes=1)`` | |
+| ``OpponentModel(config: AgentConfig, game: GameConfig, device="cpu", seed=0, lanes=1, learning=True)`` | learning=False: no optimiser |
 | ``predict(inputs, episode_starts=None) -> (position, sigma)`` | inputs dict of (B, 3), (B,), (B, 3) -> (B, 2) m, (B,) m |
 | ``estimate(inputs, episode_starts=None) -> OpponentEstimate`` | the same, for ``Mediator.observations`` |
 | ``reset_hidden(mask)`` | mask (B,) bool |
@@ -129,14 +129,15 @@ class OpponentModel:
     ``lanes`` parallel episodes.
     """
 
-    def __init__(self, config: AgentConfig, game: GameConfig, device="cpu", seed: int = 0, lanes: int = 1):
+    def __init__(self, config: AgentConfig, game: GameConfig, device="cpu", seed: int = 0, lanes: int = 1,
+                 learning: bool = True):
         self.config, self.cfg, self.game = config, config.opponent_model, game
         self.device = torch.device(device)
         init_seed, rng_seed = learner_seeds(seed, 2)
         self.net = build_seeded(
             init_seed, lambda: SequenceNet(INPUT_DIM, config.hidden_dim, 3, config.memory)
         ).to(self.device)
-        self.optimizer = adam(self.net.parameters(), lr=config.lr)
+        self.optimizer = adam(self.net.parameters(), lr=config.lr) if learning else None
         self.rng = np.random.default_rng(rng_seed)  # minibatch order
         self.updates = 0
         self.hidden = self.net.initial_state(lanes, self.device)

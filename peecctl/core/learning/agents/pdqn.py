@@ -131,7 +131,8 @@ class RecurrentPDQN:
     initial weights, the exploration and the replay sampling; ``lanes`` parallel episodes.
     """
 
-    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1):
+    def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
+                 learning: bool = True):
         self.obs_dim, self.config, self.cfg, self.td3 = obs_dim, config, config.pdqn, config.td3
         self.device = torch.device(device)
         init_seed, rng_seed = learner_seeds(seed, 2)
@@ -143,8 +144,8 @@ class RecurrentPDQN:
         self.q_net = q_net.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.q_target = copy.deepcopy(self.q_net).requires_grad_(False)
-        self.actor_optimizer = adam(self.actor.parameters(), lr=config.lr)
-        self.q_optimizer = adam(self.q_net.parameters(), lr=config.lr)
+        self.actor_optimizer = adam(self.actor.parameters(), lr=config.lr) if learning else None
+        self.q_optimizer = adam(self.q_net.parameters(), lr=config.lr) if learning else None
         self.rng = np.random.default_rng(rng_seed)  # exploration and replay sampling
         self.updates = 0
         self.actor_hidden = self.actor.initial_state(lanes, self.device)  # acting memories
@@ -298,7 +299,7 @@ class RecurrentPDQN:
 
 class PDQNPlayer(LearningPlayer):
     """The P-DQN pursuer: :class:`RecurrentPDQN` (module "pdqn") and, when enabled, the opponent
-    model. ``seed`` seeds both (sub-seeds); ``learning=False`` builds no replay."""
+    model. ``seed`` seeds both (sub-seeds); ``learning=False`` builds no replay and no optimiser."""
 
     acting_networks = {**LearningPlayer.acting_networks, "pdqn": ("actor", "q_net")}
 
@@ -307,8 +308,8 @@ class PDQNPlayer(LearningPlayer):
         if role != "pursuer":
             raise ValueError(f"P-DQN plays the pursuer only, not {role!r}")
         pdqn_seed, model_seed = learner_seeds(seed, 2)
-        super().__init__(role, config, device, model_seed, lanes)
-        self.pdqn = RecurrentPDQN(self.obs_dim, self.agent, device, seed=pdqn_seed, lanes=lanes)
+        super().__init__(role, config, device, model_seed, lanes, learning)
+        self.pdqn = RecurrentPDQN(self.obs_dim, self.agent, device, seed=pdqn_seed, lanes=lanes, learning=learning)
         self.replay = (SequenceReplay(lanes, self.obs_dim, self.agent.replay_size,
                                       action_dim=REPLAY_ACTION_DIM, device=device) if learning else None)
         self.pdqn_updates = 0

@@ -39,13 +39,14 @@ class LearningPlayer:
 
     Parameters: ``role`` "pursuer" or "evader"; ``config`` the whole config (the player's
     section is ``agents.<role>``); ``device``; ``opponent_model_seed``; ``lanes`` parallel
-    training episodes.
+    training episodes; ``learning=False``: a player that only acts (no optimisers, no experience).
     """
 
     #: module name -> the attribute names of the networks it acts with (a subclass adds its modules')
     acting_networks: dict[str, tuple[str, ...]] = ACTING_NETWORKS
 
-    def __init__(self, role: str, config: PEECConfig, device, opponent_model_seed: int, lanes: int):
+    def __init__(self, role: str, config: PEECConfig, device, opponent_model_seed: int, lanes: int,
+                 learning: bool = True):
         if role not in PLAYERS:
             raise ValueError(f"role must be one of {PLAYERS}, not {role!r}")
         self.role = role
@@ -55,7 +56,8 @@ class LearningPlayer:
         self.obs_dim = observation_dim(self.features)
         self.opponent_model = None
         if self.agent.opponent_model.enabled:
-            self.opponent_model = OpponentModel(self.agent, config.game, device, seed=opponent_model_seed, lanes=lanes)
+            self.opponent_model = OpponentModel(self.agent, config.game, device, seed=opponent_model_seed, lanes=lanes,
+                                                learning=learning)
         self.explore = False  # training sets True: exploration noise, sampled actions, warm-up
         self.query_sampling_seed: int | None = None  # set: a Bernoulli query policy samples q when not exploring
         # the reference player's steering (SPEC 4b): it guides the warm-up (td3.warmup = reference) and is
@@ -67,6 +69,11 @@ class LearningPlayer:
         self.acting_lanes: LaneSubset | None = None  # set by on_lanes: the only lanes act and estimate compute
         self.transitions = 0  # valid transitions observed so far (all lanes)
         self.update_seconds: dict[str, float] = defaultdict(float)  # wall time spent in each module's updates
+
+    @property
+    def hidden_dim(self) -> int:
+        """The width of its networks (``agents.<role>.hidden_dim``)."""
+        return self.agent.hidden_dim
 
     @property
     def modules(self) -> dict:

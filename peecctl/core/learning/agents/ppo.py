@@ -30,7 +30,7 @@ Public API (B lanes, T = ``ppo.rollout_steps``):
 
 | call | shapes |
 |---|---|
-| ``RecurrentPPO(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1, reference=None)`` | reference: obs (..., obs_dim) -> q_ref (...), the target of ``ppo.imitation`` |
+| ``RecurrentPPO(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1, reference=None, learning=True)`` | reference: obs (..., obs_dim) -> q_ref (...), the target of ``ppo.imitation``; learning=False: no optimiser |
 | ``act(obs, deterministic=False) -> (q, logp, value)`` | obs (B, obs_dim) -> q (B,) int64, logp (B,), value (B,) float32 |
 | ``value(obs) -> (B,)`` | V of obs from the current memory, which it leaves unchanged |
 | ``reset_hidden(mask)`` | mask (B,) bool: lanes that start a new episode before the next ``act`` (all True with another B: a fresh memory of B lanes) |
@@ -206,7 +206,7 @@ class RecurrentPPO:
     """
 
     def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
-                 reference=None):
+                 reference=None, learning: bool = True):
         self.obs_dim, self.config, self.cfg = obs_dim, config, config.ppo
         self.reference = reference  # obs -> q_ref: the target of ppo.imitation (None: no imitation)
         self.device = torch.device(device)
@@ -218,7 +218,8 @@ class RecurrentPPO:
         start_near_probability(policy.head[-1], self.cfg.initial_query_probability)
         self.policy = policy.to(self.device)
         self.value_net = value_net.to(self.device)
-        self.optimizer = adam([*self.policy.parameters(), *self.value_net.parameters()], lr=config.ppo.lr)
+        params = [*self.policy.parameters(), *self.value_net.parameters()]
+        self.optimizer = adam(params, lr=config.ppo.lr) if learning else None
         self.rng = np.random.default_rng(rng_seed)  # sampled queries and minibatch order
         self.updates = 0
         self.hidden = self._zero_hidden(lanes)  # (policy, value) acting memory

@@ -32,22 +32,22 @@ class ShadowPlayer(LearningPlayer):
 
     ``query_rule``: a callable ``obs (B, 18) -> q (B,)`` in place of the PPO query module
     (pursuer only). ``seed`` seeds every module (each gets its own sub-seed). ``learning=False``
-    builds no replay (a player only evaluated).
+    builds no replay and no optimiser (a player only evaluated).
     """
 
     def __init__(self, role: str, config: PEECConfig, device="cpu", seed: int = 0, lanes: int = 1,
                  query_rule=None, learning: bool = True):
         nav_seed, query_seed, model_seed = learner_seeds(seed, 3)
-        super().__init__(role, config, device, model_seed, lanes)
+        super().__init__(role, config, device, model_seed, lanes, learning)
         self.navigation = RecurrentTD3(self.obs_dim, self.agent, device, seed=nav_seed, lanes=lanes,
-                                       reference=self.reference_steering)
+                                       reference=self.reference_steering, learning=learning)
         self.replay = SequenceReplay(lanes, self.obs_dim, self.agent.replay_size, device=device) if learning else None
         self.query_rule = query_rule if role == "pursuer" else None
         self.query = None
         self.rollout = None
         if role == "pursuer" and query_rule is None:
             self.query = RecurrentPPO(self.obs_dim, self.agent, device, seed=query_seed, lanes=lanes,
-                                      reference=self.reference_query)
+                                      reference=self.reference_query, learning=learning)
             self.rollout = self.query.new_rollout()
         self.td3_updates = 0
         self._last_query = None  # (q, logp, value) of the last act, for PPO's rollout

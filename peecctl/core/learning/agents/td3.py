@@ -12,7 +12,7 @@ Public API (B lanes = parallel episodes, W = burn_in + sequence_length):
 
 | call | shapes |
 |---|---|
-| ``RecurrentTD3(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1, reference=None)`` | reference: obs (N, obs_dim) -> steering (N,), the target of ``td3.imitation`` |
+| ``RecurrentTD3(obs_dim, config: AgentConfig, device="cpu", seed=0, lanes=1, reference=None, learning=True)`` | reference: obs (N, obs_dim) -> steering (N,), the target of ``td3.imitation``; learning=False: no optimisers (acting only) |
 | ``act(obs, explore=True, uniform=False, guide=None, lanes=None) -> np.ndarray`` | obs (B, obs_dim) -> action (B,) in [-1, 1]; ``lanes``: computed on those only |
 | ``reset_hidden(mask)`` | mask (B,) bool: lanes that start a new episode before the next ``act`` (all True with another B: a fresh memory of B lanes) |
 | ``sample(replay) -> SequenceBatch`` | batch_size sequences of W steps, with this learner's rng |
@@ -75,7 +75,7 @@ class RecurrentTD3:
     """
 
     def __init__(self, obs_dim: int, config: AgentConfig, device="cpu", seed: int = 0, lanes: int = 1,
-                 action_dim: int = ACTION_DIM, reference=None):
+                 action_dim: int = ACTION_DIM, reference=None, learning: bool = True):
         # obs (N, obs_dim) -> steering (N,): the imitation target of td3.imitation; without one (HyAR's latent
         # TD3) the actor loss is the paper's
         self.reference = reference
@@ -96,10 +96,11 @@ class RecurrentTD3:
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic1_target = copy.deepcopy(self.critic1).requires_grad_(False)
         self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
-        self.actor_optimizer = adam(self.actor.parameters(), lr=config.lr)
+        # a player that only acts builds no optimiser: the first one a process builds costs seconds (torch imports _dynamo)
+        self.actor_optimizer = adam(self.actor.parameters(), lr=config.lr) if learning else None
         self.critic_optimizer = adam(
             [*self.critic1.parameters(), *self.critic2.parameters()], lr=config.lr
-        )
+        ) if learning else None
         self.noise_generator = torch.Generator(device=self.device).manual_seed(noise_seed)
         self.rng = np.random.default_rng(rng_seed)  # exploration noise and replay sampling
         self.updates = 0  # critic updates so far; the actor learns on every policy_delay-th
