@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from peecctl.core.learning import opponents as lane_mixing
 from peecctl.core.learning.agents.networks import LaneSubset, SequenceNet, step_on_lanes
 from peecctl.core.learning.agents.player import LearningPlayer
 from tests.training_checks import comparable, interrupted_run
@@ -42,11 +43,37 @@ def test_a_step_on_some_lanes_gives_those_lanes_the_whole_batchs_numbers_and_lea
 
 
 def _run(config, steps: int, every_lane: bool, monkeypatch):
+    cut = []  # per on_lanes call: did the player compute some lanes only?
     if every_lane:  # the learners compute every lane, as before step_on_lanes
         monkeypatch.setattr(LearningPlayer, "on_lanes", lambda self, lanes: contextlib.nullcontext(self))
+    else:  # the tiny networks on their own lanes too (by default only networks of SPEC's width are cut)
+        monkeypatch.setattr(lane_mixing, "LANE_SUBSET_MIN_HIDDEN", 0)
+        on_lanes = LearningPlayer.on_lanes
+        monkeypatch.setattr(LearningPlayer, "on_lanes", lambda self, lanes: cut.append(lanes is not None) or on_lanes(self, lanes))
     trainer, sink = interrupted_run(config, steps, save=False)
     monkeypatch.undo()
+    assert every_lane or any(cut)  # the cut ran
     return trainer, sink
+
+
+class _Player:
+    def __init__(self, hidden_dim):
+        self.hidden_dim, self.asked = hidden_dim, []
+
+    def on_lanes(self, lanes):
+        self.asked.append(lanes)
+        return contextlib.nullcontext(self)
+
+
+def test_only_players_of_specs_width_compute_their_lanes_alone():
+    lanes = LaneSubset.of(np.arange(40), 256)
+    wide, narrow = _Player(256), _Player(64)  # SPEC's width; the quick profile's (the cut costs more than it saves)
+    for player in (wide, narrow):
+        with lane_mixing._on_lanes(player, lanes):
+            pass
+    assert wide.asked == [lanes] and narrow.asked == [None]
+    with lane_mixing._on_lanes(object(), lanes) as scripted:  # a scripted player: every lane, nothing asked
+        assert scripted is None
 
 
 def test_learners_that_compute_only_their_lanes_learn_exactly_what_they_learned_computing_every_lane(

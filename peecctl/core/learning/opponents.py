@@ -52,6 +52,12 @@ from peecctl.core.learning.stored import FrozenPlayer, check_compatible, is_stor
 from peecctl.core.simulation.mediator import OpponentEstimate
 from peecctl.core.simulation.reference import reference_player
 
+#: A learned player computes only the lanes it plays where its networks are at least this wide
+#: (``hidden_dim``): at SPEC's 256 acting costs 17 % less; at 64 and 128 the cut's indexing costs
+#: what it saves or more (+4 % at 256 lanes, +37 % at the quick profile's 64 lanes;
+#: ``benchmarks/acting_speed.py``, docs/performance.md).
+LANE_SUBSET_MIN_HIDDEN = 256
+
 CO_TRAINED, VS_REFERENCE_EVADER, VS_REFERENCE_PURSUER, VS_PAST_EVADER, VS_PAST_PURSUER = range(5)
 MODE_NAMES = ("co-trained", "vs-reference-evader", "vs-reference-pursuer", "vs-past-evader", "vs-past-pursuer")
 #: The modes in which each role's learner plays (and learns).
@@ -188,9 +194,12 @@ class LaneMix:
 
 
 def _on_lanes(player, lanes: LaneSubset | None):
-    """A learned player (the learner, a past checkpoint) computes the lanes ``lanes`` only; any other
-    player (scripted) computes every lane."""
-    return player.on_lanes(lanes) if hasattr(player, "on_lanes") else contextlib.nullcontext()
+    """A learned player (the learner, a past checkpoint, a stored run's) at least
+    ``LANE_SUBSET_MIN_HIDDEN`` wide computes the lanes ``lanes`` only; a narrower one, and any other
+    player (scripted), computes every lane (the same numbers either way: tests/test_lanes.py)."""
+    if not hasattr(player, "on_lanes"):
+        return contextlib.nullcontext()
+    return player.on_lanes(lanes if player.hidden_dim >= LANE_SUBSET_MIN_HIDDEN else None)
 
 
 def opponent_player(name: str, role: str, config: PEECConfig, stored, device, lanes: int):

@@ -143,6 +143,10 @@ class FrozenPlayer:
     def on_lanes(self, lanes):
         return self.player.on_lanes(lanes)
 
+    @property
+    def hidden_dim(self) -> int:
+        return self.player.hidden_dim
+
     def estimate(self, inputs: dict):
         with autocast(self.device, self.amp, "evaluation.amp"):
             return self.player.estimate(inputs)
