@@ -116,6 +116,21 @@ def render(rows: list[dict], *, as_json: bool, title: str | None = None, columns
     Console(width=None if sys.stdout.isatty() else WIDE_OUTPUT).print(table)
 
 
+def check_held_out(episodes: int | None, eval_seed: int | None, out: Path | None = None, *,
+                   episodes_option: str = "--episodes") -> None:
+    """The options of the held-out episodes every evaluating command takes: at least one episode
+    (``episodes_option`` names the option), an evaluation seed >= 0, and a writable ``--out``."""
+    # lazy: the report layer loads when a command runs, not when the CLI starts
+    from peecctl.core.report.output import check_output
+
+    if episodes is not None and episodes < 1:
+        raise UsageError(f"{episodes_option} must be at least 1")
+    if eval_seed is not None and eval_seed < 0:
+        raise UsageError("--eval-seed must be >= 0")
+    if out is not None:
+        check_output(out)
+
+
 def resolve_device(device: str) -> str:
     """``--device``: cpu, cuda (refused where torch sees no GPU) or auto (cuda where there is one)."""
     # lazy: torch loads only in commands that play or train

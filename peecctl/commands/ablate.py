@@ -16,6 +16,7 @@ from peecctl.commands._common import (
     ConfigFile,
     JsonFlag,
     SetOverrides,
+    check_held_out,
     open_store,
     print_json,
     render,
@@ -86,10 +87,7 @@ def ablation_jobs(kind: str, *, method: str = "shadow", episodes: int | None = N
         raise UsageError(f"--method {method!r}: the ablations are of {', '.join(ABLATION_METHODS)}")
     if episodes is not None and episodes < 1:
         raise UsageError("--episodes must be at least 1")
-    if eval_episodes < 1:
-        raise UsageError("--eval-episodes must be at least 1")
-    if eval_seed is not None and eval_seed < 0:
-        raise UsageError("--eval-seed must be >= 0")
+    check_held_out(eval_episodes, eval_seed, episodes_option="--eval-episodes")
     base = training_config(profile, config, set_, episodes, None, {"name": method})
     configs = {slug(name): cfg for name, cfg in ablation_configs(kind, base).items()}
     return sweep_jobs(configs, seeds, eval_episodes=eval_episodes, eval_seed=eval_seed, device=device)

@@ -14,13 +14,13 @@ import typer
 from peecctl.commands._common import (
     DbOption,
     JsonFlag,
+    check_held_out,
     open_store,
     print_json,
     render,
     resolve_device,
     set_threads,
 )
-from peecctl.core.foundation.errors import UsageError
 
 
 def crossplay(
@@ -54,15 +54,9 @@ def crossplay(
         select_crossplay_runs,
     )
     from peecctl.core.report.crossplay_page import crossplay_json, write_crossplay_report
-    from peecctl.core.report.output import check_output
     from peecctl.core.store.engine import display_url
 
-    if episodes is not None and episodes < 1:
-        raise UsageError("--episodes must be at least 1")
-    if eval_seed is not None and eval_seed < 0:
-        raise UsageError("--eval-seed must be >= 0")
-    if out is not None:
-        check_output(out)
+    check_held_out(episodes, eval_seed, out)
     device = resolve_device(device)
     store = open_store(ctx, db)
     run_ids, notes = select_crossplay_runs(store, experiment=experiment, runs=runs)

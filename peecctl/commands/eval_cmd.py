@@ -10,6 +10,7 @@ import typer
 from peecctl.commands._common import (
     JsonFlag,
     SetOverrides,
+    check_held_out,
     open_store,
     print_json,
     render,
@@ -44,10 +45,7 @@ def evaluate_run(
 
     if (run is None) == (experiment is None):
         raise UsageError("name one RUN or --experiment NAME")
-    if episodes is not None and episodes < 1:
-        raise UsageError("--episodes must be at least 1")
-    if eval_seed is not None and eval_seed < 0:
-        raise UsageError("--eval-seed must be >= 0")
+    check_held_out(episodes, eval_seed)
     device = resolve_device(device)
     store = open_store(ctx, db)
     if experiment is not None:

@@ -14,13 +14,13 @@ import typer
 from peecctl.commands._common import (
     DbOption,
     JsonFlag,
+    check_held_out,
     open_store,
     print_json,
     render,
     resolve_device,
     set_threads,
 )
-from peecctl.core.foundation.errors import UsageError
 
 DEFAULT_KS = "0,10,20,40,100"
 
@@ -52,18 +52,12 @@ def panel(
     from peecctl.core.analysis.metrics import format_metric
     from peecctl.core.experiments.crossplay import common_setting, crossplay_runs
     from peecctl.core.experiments.panel import analyze_panel, collect_panel, select_panel_runs
-    from peecctl.core.report.output import check_output
     from peecctl.core.report.panel_page import panel_json, write_panel_report
     from peecctl.core.simulation.reference import parse_ks
     from peecctl.core.store.engine import display_url
 
     periods = parse_ks(ks)
-    if episodes is not None and episodes < 1:
-        raise UsageError("--episodes must be at least 1")
-    if eval_seed is not None and eval_seed < 0:
-        raise UsageError("--eval-seed must be >= 0")
-    if out is not None:
-        check_output(out)
+    check_held_out(episodes, eval_seed, out)
     device = resolve_device(device)
     store = open_store(ctx, db)
     run_ids, notes = select_panel_runs(store, experiment=experiment, runs=runs)

@@ -14,6 +14,7 @@ import typer
 from peecctl.commands._common import (
     DbOption,
     JsonFlag,
+    check_held_out,
     open_store,
     print_json,
     render,
@@ -37,18 +38,6 @@ Out = Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.md", help
 EvalOverrides = Annotated[list[str] | None, typer.Option("--set", help="An evaluation override as in `peecctl eval --set`, e.g. evaluation.query=sampled (repeatable).")]
 
 
-def _common_checks(episodes: int | None, eval_seed: int | None, out: Path | None) -> None:
-    # lazy: the command's library loads when it runs, not when the CLI starts
-    from peecctl.core.report.output import check_output
-
-    if episodes is not None and episodes < 1:
-        raise UsageError("--episodes must be at least 1")
-    if eval_seed is not None and eval_seed < 0:
-        raise UsageError("--eval-seed must be >= 0")
-    if out is not None:
-        check_output(out)
-
-
 def _announce(text: str) -> None:
     typer.echo(text, err=True)
 
@@ -67,7 +56,7 @@ def _sweep(ctx: typer.Context, name: str, runs: list[str], values: str | None, e
 
     param = parameter(name)
     parsed = parse_values(values, param)
-    _common_checks(episodes, eval_seed, out)
+    check_held_out(episodes, eval_seed, out)
     device = resolve_device(device)
     store = open_store(ctx, db)
     run_ids = [store.resolve_run(r) for r in runs]
@@ -185,7 +174,7 @@ def uncertainty(
         raise UsageError("--seed must be >= 0")
     if eval_set is not None and (episodes is not None or eval_seed is not None or force or set_):
         raise UsageError("--eval-set names stored records: drop --episodes, --eval-seed, --set and --force")
-    _common_checks(episodes, eval_seed, out)
+    check_held_out(episodes, eval_seed, out)
     device = resolve_device(device)
     store = open_store(ctx, db)
     run_id = store.resolve_run(run)
