@@ -488,7 +488,9 @@ def test_exact_resume_with_every_recipe_field_set(tiny_config):
               "agents.pursuer.td3.warmup=reference", "agents.evader.td3.warmup=reference", "agents.pursuer.td3.imitation=1",
               "agents.pursuer.ppo.imitation=1", "agents.pursuer.ppo.imitation_period=20",
               "agents.pursuer.ppo.activation=tanh", "agents.pursuer.ppo.imitation_balance=true",
-              "agents.pursuer.td3.update_every=64", "agents.evader.td3.update_every=64"]  # fewer updates, for time
+              "agents.pursuer.td3.update_every=64", "agents.evader.td3.update_every=64",  # fewer updates, for time
+              "training.opponents.past_weighting=pfsp", "training.validation_reference_episodes=2",
+              "training.best_window=3", "training.policy_average=2"]
     uninterrupted, first, resumed = resumed_run(tiny_config(*fields, episodes=40), steps=450)
     assert 16 <= first.episodes_done < 40
     assert_same_parameters(uninterrupted.pursuer.navigation.actor, resumed.pursuer.navigation.actor)

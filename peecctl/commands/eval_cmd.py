@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from peecctl.commands._common import (
+    CHECKPOINT_HELP,
     JsonFlag,
     SetOverrides,
     check_held_out,
@@ -31,7 +32,7 @@ def evaluate_run(
     episodes: Annotated[int | None, typer.Option("--episodes", help="Held-out episodes (default: evaluation.episodes, 500).")] = None,
     eval_seed: Annotated[int | None, typer.Option("--eval-seed", help="The evaluation seed (default: evaluation.seed).")] = None,
     set_: SetOverrides = None,
-    checkpoint: Annotated[str, typer.Option("--checkpoint", help="latest, best (highest validation P_win) or a number of training episodes.")] = "latest",
+    checkpoint: Annotated[str, typer.Option("--checkpoint", help=CHECKPOINT_HELP)] = "latest",
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "cpu",
     db: Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")] = None,
     as_json: JsonFlag = False,
@@ -95,13 +96,13 @@ def _evaluate_one(store, run_id: str, episodes, eval_seed, overrides, checkpoint
     # lazy: the command's library loads when it runs, not when the CLI starts
     from peecctl.core.analysis.metrics import compute_metrics
     from peecctl.core.experiments.evalsets import EvalSetId
-    from peecctl.core.experiments.evaluation import choose_checkpoint, evaluate, stored_policy
-    from peecctl.core.experiments.runs import check_settled
+    from peecctl.core.experiments.evaluation import evaluate, stored_policy
+    from peecctl.core.experiments.runs import check_settled, stored_checkpoint
     from peecctl.core.learning.methods import method_label
 
-    check_settled(store.run(run_id), checkpoint)
-    checkpoints = store.artifacts(run_id, kind="checkpoint")
-    step = choose_checkpoint(checkpoints, store.metrics(run_id, key="validation/P_win"), checkpoint)
+    record = store.run(run_id)
+    check_settled(record, checkpoint)
+    step = stored_checkpoint(store, record, checkpoint)
     config, state = stored_policy(store, run_id, step)
     set_threads(config)
     tic = time.perf_counter()

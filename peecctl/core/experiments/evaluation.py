@@ -11,6 +11,8 @@ which seeds and overrides produced it, so re-running the same evaluation replace
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import pandas as pd
 import torch
@@ -130,11 +132,32 @@ def replay_positions(run_config: PEECConfig, policy_state: dict, episodes: pd.Da
                          deterministic=True, pins=pins, positions=True)
 
 
-def choose_checkpoint(checkpoints: pd.DataFrame, curve: pd.DataFrame, which: str) -> int:
+#: What ``--checkpoint best`` ranks: the first of these keys the run's curve has.
+BEST_KEYS = ("reference/score", "validation/P_win")
+
+
+def best_episode(curve: pd.DataFrame, steps: Sequence[int], window: int = 1) -> int | None:
+    """The checkpoint (its training episodes) that ends the ``window`` consecutive validations with the highest
+    mean score (ties: the later), the score being the first of :data:`BEST_KEYS` in ``curve`` (metric rows),
+    among the validations at ``steps``; a run with fewer validations: their mean, so its last. None: no score."""
+    for key in BEST_KEYS:
+        scores = curve[(curve["key"] == key) & curve["episode"].isin(steps)].sort_values("episode")
+        if len(scores):
+            break
+    else:
+        return None
+    values, episodes = scores["value"].to_numpy(dtype=float), scores["episode"].to_numpy()
+    width = min(window, len(values))
+    means = np.convolve(values, np.ones(width) / width, mode="valid")  # means[j]: validations j .. j + width - 1
+    last = len(means) - 1 - int(np.argmax(means[::-1]))                 # the highest, the later of ties
+    return int(episodes[last + width - 1])
+
+
+def choose_checkpoint(checkpoints: pd.DataFrame, curve: pd.DataFrame, which: str, window: int = 1) -> int:
     """The step (training episodes) of the policy checkpoint named by ``which``.
 
-    ``latest``: the last one; ``best``: the highest validation P_win (ties: the later);
-    a number: the checkpoint at that many training episodes.
+    ``latest``: the last one; ``best``: :func:`best_episode` over ``window`` validations (``training.best_window``;
+    1: the highest validation score, ties the later); a number: the checkpoint at that many training episodes.
     """
     steps = sorted(int(s) for s in checkpoints["step"].dropna())
     if not steps:
@@ -142,12 +165,8 @@ def choose_checkpoint(checkpoints: pd.DataFrame, curve: pd.DataFrame, which: str
     if which == "latest":
         return steps[-1]
     if which == "best":
-        wins = curve[curve["key"] == "validation/P_win"]
-        wins = wins[wins["episode"].isin(steps)]
-        if not len(wins):
-            return steps[-1]
-        best = wins.sort_values(["value", "episode"]).iloc[-1]
-        return int(best["episode"])
+        best = best_episode(curve, steps, window)
+        return steps[-1] if best is None else best
     try:
         step = int(which)
     except ValueError:

@@ -13,7 +13,7 @@ import pandas as pd
 from peecctl.core.analysis.metrics import UNDEFINED
 from peecctl.core.experiments.ablation import DetectedAblation, detect_ablation
 from peecctl.core.experiments.evalsets import EvalSetId
-from peecctl.core.experiments.evaluation import choose_checkpoint
+from peecctl.core.experiments.evaluation import BEST_KEYS, choose_checkpoint
 from peecctl.core.foundation.config import GameConfig, PEECConfig, from_stored
 from peecctl.core.foundation.errors import UsageError
 from peecctl.core.foundation.serialization import unpack
@@ -177,6 +177,14 @@ def run_config(record: Mapping[str, Any]) -> PEECConfig:
     return from_stored(record["config"], record.get("config_schema"))
 
 
+def stored_checkpoint(store, record: Mapping[str, Any], which: str) -> int:
+    """The step of the checkpoint ``which`` (latest, best, N: :func:`choose_checkpoint`) of a stored run,
+    ``best`` over the run's own ``training.best_window``."""
+    return choose_checkpoint(store.artifacts(record["id"], kind="checkpoint"),
+                             store.metrics(record["id"], key=list(BEST_KEYS)), which,
+                             window=run_config(record).training.best_window)
+
+
 def _differences(a: Mapping, b: Mapping, prefix: str) -> list[str]:
     out = []
     for key in sorted(set(a) | set(b)):
@@ -230,8 +238,7 @@ def stored_runs(store, run_ids: Sequence[str], checkpoint: str | None = "latest"
         check_settled(record, checkpoint)
         if checkpoint is not None:
             try:
-                step = choose_checkpoint(store.artifacts(record["id"], kind="checkpoint"),
-                                         store.metrics(record["id"], key="validation/P_win"), checkpoint)
+                step = stored_checkpoint(store, record, checkpoint)
             except UsageError as exc:
                 raise UsageError(f"run {record['id']} ({record['name']}): {exc}") from None
         out.append(StoredRun(record["id"], label, str(record["name"]), row["method"], config, step))

@@ -379,6 +379,11 @@ class OpponentsConfig:
         0.0, "share of lanes in which a learner meets a past checkpoint of its opponent (half for each learner), "
              "drawn from the last opponents.past_pool validation checkpoints, redrawn at every validation", ge=0, le=1)
     past_pool: int = _field(4, "how many of the latest validation checkpoints the past opponents are drawn from", ge=1)
+    past_weighting: str = _field(
+        "uniform", "how each learner's past opponent is drawn from the pool at every validation: uniform, or pfsp "
+                   "(prioritised fictitious self-play, 'hardest first': weight (1 - x)^2, x the learner's win rate "
+                   "against that checkpoint in its past lanes so far, (wins + 1) / (games + 2); docs/recipe.md)",
+        choices=("uniform", "pfsp"))
     learner: str = _field(
         "both", "which players learn: both, or only the pursuer (every lane against opponents.reference_evader) or "
                 "the evader (every lane against opponents.reference_pursuer), e.g. a best response to a frozen "
@@ -397,6 +402,26 @@ class TrainingConfig:
              "--profile quick (a 20,000-episode run validated every 250 spends a quarter of its time there: "
              "docs/performance.md)", ge=1)
     validation_episodes: int = _field(50, "episodes of one validation (fixed seeds, deterministic policies)", ge=1)
+    validation_reference_episodes: int = _field(
+        0, "at every validation, also play each learner this many episodes (the first of the validation seeds) against "
+           "each of training.validation_reference_pursuer / _evader: curves reference/..., and the score "
+           "--checkpoint best ranks (0: off, validation plays the co-trained pair only; docs/training.md)", ge=0)
+    validation_reference_pursuer: Names = _field(
+        ("scripted-k0", "scripted-k40"), "the scripted pursuers the learned evader validates against "
+                                         "(training.validation_reference_episodes)",
+        min_items=1, pattern=(r"scripted-k\d+", "scripted-kK with K >= 0"))
+    validation_reference_evader: Names = _field(
+        TRAINING_REFERENCE_EVADERS, "the scripted evaders the learned pursuer validates against",
+        min_items=1, pattern=("|".join(TRAINING_REFERENCE_EVADERS), ", ".join(TRAINING_REFERENCE_EVADERS)))
+    policy_average: int = _field(
+        1, "the policy each validation plays and each checkpoint stores (what eval, the panel and the past "
+           "opponents meet): the mean of the learners' acting weights at the last this many validations, "
+           "stochastic weight averaging over checkpoints; the learners go on from their own weights "
+           "(1: the current weights)", ge=1)
+    best_window: int = _field(
+        1, "--checkpoint best: the checkpoint that ends the run of this many consecutive validations with the highest "
+           "mean score (reference/score where the run validates against reference players, else validation/P_win); "
+           "1: the single highest validation", ge=1)
     parallel_episodes: int = _field(256, "training episodes played at once (lanes of the batched game); the TD3 and PPO schedules in docs/learners.md assume 256", ge=1)
     max_loss: float = _field(1e6, "a loss above this (or NaN) stops the run as FAILED, naming the network", gt=0)
     torch_threads: int = _field(0, "torch CPU threads (0: this job's share of the cores beside the other peecctl jobs of the host, all of them when alone; docs/performance.md)", ge=0)
@@ -684,7 +709,7 @@ def describe(config) -> list[tuple[str, Any, str]]:
 #: The layout of the config a run stores (``runs.config_schema``). Adding a field: bump this,
 #: and give the field, under the new number in ``ADDED_FIELDS``, the value that reproduces what
 #: peecctl did before the field existed (``tests/test_config_schema.py`` fails until you do).
-CONFIG_SCHEMA = 2
+CONFIG_SCHEMA = 3
 
 
 @dataclass(frozen=True)
@@ -732,6 +757,14 @@ ADDED_FIELDS: dict[int, dict[str, Any]] = {
         "training.opponents.learner": "both",
         "training.init_pursuer": "",
         "training.init_evader": "",
+    },
+    3: {  # the league's draw of past opponents; validation against reference players; the best window
+        "training.opponents.past_weighting": "uniform",
+        "training.validation_reference_episodes": 0,
+        "training.validation_reference_pursuer": ["scripted-k0", "scripted-k40"],
+        "training.validation_reference_evader": ["flee", "random-steering"],
+        "training.best_window": 1,
+        "training.policy_average": 1,
     },
 }
 

@@ -22,7 +22,10 @@ assigned at each episode start from the lane's index, so the assignment is deter
   The lanes of a mode are the same ones at every episode start, so each lane keeps its player.
 - The past opponents are the acting networks of the last ``past_pool`` validation
   checkpoints (exactly what the run stores as its "checkpoint" artifacts), one per role
-  at a time, redrawn after every validation.
+  at a time, redrawn after every validation: uniformly, or by prioritised fictitious self-play
+  (``past_weighting = "pfsp"``, :func:`past_weights`): the checkpoints the learner beats least
+  often in its past lanes are drawn most. An episode counts for the checkpoint its lane met
+  when it ended.
 - A reference may be a stored run's player, ``run:REF[@EPISODE]``: a
   :class:`~peecctl.core.learning.stored.FrozenPlayer` with that checkpoint's weights.
 - ``learner = "pursuer"`` (``"evader"``): only that player learns, and every lane is
@@ -49,6 +52,7 @@ from peecctl.core.foundation.errors import UsageError
 from peecctl.core.learning.agents.networks import LaneSubset
 from peecctl.core.learning.methods import build_players
 from peecctl.core.learning.stored import FrozenPlayer, check_compatible, is_stored, require
+from peecctl.core.simulation.game import CAPTURE
 from peecctl.core.simulation.mediator import OpponentEstimate
 from peecctl.core.simulation.reference import reference_player
 
@@ -105,6 +109,32 @@ def lane_modes(lanes: int, config: PEECConfig, episodes_started: int, have_past:
     return modes
 
 
+def learner_wins(past_role: str, outcome: np.ndarray) -> np.ndarray:
+    """(n,) bool: the episodes with these outcomes that the learner facing a past ``past_role`` won
+    (a pursuer wins by capture; an evader by anything else: escape to the time limit or a shot)."""
+    captured = outcome == CAPTURE
+    return captured if past_role == "evader" else ~captured
+
+
+def past_weights(results: list[tuple[int, int]], weighting: str) -> np.ndarray:
+    """The probability of drawing each checkpoint of the pool, from the learner's (wins, games) against
+    each: uniform, or PFSP's (1 - x)^2 with x = (wins + 1) / (games + 2) (0.5 before any game)."""
+    if weighting == "uniform":
+        weights = np.ones(len(results))
+    else:
+        wins, games = np.array(results, dtype=float).reshape(-1, 2).T
+        weights = (1.0 - (wins + 1.0) / (games + 2.0)) ** 2
+    return weights / weights.sum()
+
+
+def draw_past(rng: np.random.Generator, results: list[tuple[int, int]], weighting: str) -> int:
+    """The index of the pool's checkpoint a learner meets next, drawn by :func:`past_weights`
+    (uniform: one integer draw, as before ``past_weighting`` existed, so those runs draw the same)."""
+    if weighting == "uniform":
+        return int(rng.integers(len(results)))
+    return int(rng.choice(len(results), p=past_weights(results, weighting)))
+
+
 def shares(lanes: np.ndarray, n: int) -> list[np.ndarray]:
     """``lanes`` (B,) bool split into n masks: the j-th true lane (in lane order) goes to mask j mod n."""
     turn = (np.cumsum(lanes) - 1) % n
@@ -157,8 +187,20 @@ class LaneMix:
         for player in self._players():
             player.reset_lanes(mask)
 
-    def keep_lanes(self, lanes) -> None:  # pragma: no cover - training never shrinks its batch
-        raise NotImplementedError("a training LaneMix keeps every lane")
+    def keep_lanes(self, lanes) -> None:
+        """The batch shrinks to ``lanes`` (indices; evaluation drops finished episodes, as validation against
+        reference players does): every player keeps those lanes, and each lane keeps its player."""
+        lanes = np.asarray(lanes, dtype=np.int64)
+        for player in self._players():
+            player.keep_lanes(lanes)
+        count = len(lanes)
+        self._lanes = [(mask[lanes], player, LaneSubset.of(np.flatnonzero(mask[lanes]), count))
+                       for mask, player, _ in self._lanes if mask[lanes].any()]
+        self._modes = self._modes[lanes]
+        self._assigned = self._modes.copy()
+        own = np.flatnonzero(~np.isin(self._modes, list(self.others)))
+        self._learner_plays = len(own) > 0
+        self._own = LaneSubset.of(own, count)
 
     def estimate(self, inputs: dict) -> OpponentEstimate | None:
         own = None
@@ -227,6 +269,8 @@ class Opponents:
         self.rng = np.random.default_rng(seed)
         self.pool: dict[str, list[tuple[int, dict]]] = {"pursuer": [], "evader": []}  # (episode, policy state)
         self.active: dict[str, int | None] = {"pursuer": None, "evader": None}
+        # past player's role -> its checkpoint's episode -> [the learner's wins, games] against it
+        self.results: dict[str, dict[int, list[int]]] = {"pursuer": {}, "evader": {}}
         self.past = None
         if o.past_fraction > 0:
             self.past = build_players(config, device, seed=0, lanes=lanes, learning=False)
@@ -260,14 +304,27 @@ class Opponents:
         for player in self.players.values():
             player.modes = self.modes
 
+    def record_outcomes(self, lanes: np.ndarray, outcome: np.ndarray) -> None:
+        """Episodes that ended in ``lanes`` (indices; ``outcome`` (B,) the game's): those of past lanes count
+        for the checkpoint their lane meets now (:func:`past_weights`). Call before new episodes start there."""
+        for role, mode in PAST_MODE.items():
+            met = lanes[self.modes[lanes] == mode]
+            if len(met) and self.active[role] is not None:
+                tally = self.results[role].setdefault(self.active[role], [0, 0])
+                tally[0] += int(learner_wins(role, outcome[met]).sum())
+                tally[1] += len(met)
+
     def add_checkpoint(self, episode: int, policy_state: dict) -> None:
         """A validation checkpoint joins the pool; each role's past opponent is redrawn from it."""
         if self.past is None:
             return
-        size = self.config.training.opponents.past_pool
+        o = self.config.training.opponents
         for role in self.pool:
-            self.pool[role] = (self.pool[role] + [(episode, copy.deepcopy(policy_state["players"][role]))])[-size:]
-            chosen = int(self.rng.integers(len(self.pool[role])))
+            self.pool[role] = (self.pool[role] + [(episode, copy.deepcopy(policy_state["players"][role]))])[-o.past_pool:]
+            kept = {ep for ep, _ in self.pool[role]}
+            self.results[role] = {ep: tally for ep, tally in self.results[role].items() if ep in kept}
+            results = [tuple(self.results[role].get(ep, (0, 0))) for ep, _ in self.pool[role]]
+            chosen = draw_past(self.rng, results, o.past_weighting)
             self.active[role], state = self.pool[role][chosen]
             self.past[role].load_policy_state_dict(state)
             self.past[role].begin(self.lanes)
@@ -278,6 +335,11 @@ class Opponents:
                 for name, n in zip(MODE_NAMES, self.episodes, strict=True)]
         rows += [{"key": f"opponents/past_{role}_checkpoint", "step": step, "episode": episode, "value": float(ep)}
                  for role, ep in self.active.items() if ep is not None]
+        for role, results in self.results.items():  # the learner's win rate against the past players so far
+            wins, games = (sum(t[i] for t in results.values()) for i in (0, 1))
+            if games:
+                rows.append({"key": f"opponents/vs_past_{role}_win_rate", "step": step, "episode": episode,
+                             "value": wins / games})
         return rows
 
     # -- checkpoints --------------------------------------------------------------------------
@@ -288,6 +350,7 @@ class Opponents:
             for role, player in self.past.items()}
         return {"modes": self.modes.copy(), "rng": copy.deepcopy(self.rng.bit_generator.state),
                 "pool": copy.deepcopy(self.pool), "active": dict(self.active), "episodes": self.episodes.copy(),
+                "results": copy.deepcopy(self.results),
                 "past_memory": past_memory,
                 "reference_memory": {role: [p.acting_state() if hasattr(p, "acting_state") else None for p in players]
                                      for role, players in self.references.items()}}
@@ -298,6 +361,8 @@ class Opponents:
         self.pool = copy.deepcopy(state["pool"])
         self.active = dict(state["active"])
         self.episodes = np.array(state["episodes"])
+        self.results = {role: {int(ep): list(t) for ep, t in results.items()}
+                        for role, results in state.get("results", {"pursuer": {}, "evader": {}}).items()}
         for player in self.players.values():
             player.modes = self.modes
         for role, memories in state.get("reference_memory", {}).items():

@@ -32,6 +32,7 @@ which :meth:`CoTraining.load_state_dict` continues exactly as an uninterrupted r
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
@@ -51,12 +52,23 @@ from peecctl.core.foundation.serialization import pack
 from peecctl.core.foundation.threads import player_pool
 from peecctl.core.learning.agents.networks import autocast, precision
 from peecctl.core.learning.agents.player import LearningPlayer
+from peecctl.core.learning.averaging import average_states, clone_state
 from peecctl.core.learning.methods import build_players
-from peecctl.core.learning.opponents import OTHER_ROLE, Opponents, uses_others
+from peecctl.core.learning.opponents import (
+    CO_TRAINED,
+    OTHER_ROLE,
+    REFERENCE_MODE,
+    VS_REFERENCE_EVADER,
+    VS_REFERENCE_PURSUER,
+    LaneMix,
+    Opponents,
+    uses_others,
+)
 from peecctl.core.learning.shaping import distance_shaping, estimate_error, information_shaping
 from peecctl.core.learning.stored import check_compatible, require
 from peecctl.core.simulation.game import CAPTURE, SHOT, TIMEOUT, PEECGame
 from peecctl.core.simulation.mediator import Mediator
+from peecctl.core.simulation.reference import reference_player
 from peecctl.core.simulation.rollout import play_episodes, step_players
 
 STATE_VERSION = 1
@@ -146,6 +158,13 @@ class CoTraining:
         if tc.opponents.learner != "both":
             frozen = OTHER_ROLE[tc.opponents.learner]
             self.validation_players[frozen] = self.opponents.validation_opponent(frozen)
+        # weight averaging (training.policy_average): validation plays, and checkpoints store, the mean of the
+        # learners' acting weights at the last validations, (episodes, live policy states) kept in snapshots
+        self.snapshots: list[tuple[int, dict]] = []
+        self.averaged = None
+        if tc.policy_average > 1:
+            self.averaged = build_players(config, self.device, seed=0, lanes=1, learning=False)
+            self.validation_players.update({role: self.averaged[role] for role in self.learning})
         # the two players' updates, acting and validation in two threads of one torch thread each
         # instead of one of two (docs/performance.md)
         self.player_pool = player_pool(self.device) if tc.parallel_updates else None
@@ -155,6 +174,10 @@ class CoTraining:
         self.information = any(agent.information_shaping > 0 for agent in agents)
         self.mediator = Mediator(self.game, features={role: p.features for role, p in self.players.items()})
         self.validation_seeds = episode_seeds(tc.seed, tc.validation_episodes, VALIDATION)
+        # validation against reference players too (training.validation_reference_*): role -> [(name, player)]
+        self.validation_references = {
+            role: [(name, reference_player(name, config.game)) for name in names]
+            for role, names in (("pursuer", tc.validation_reference_pursuer), ("evader", tc.validation_reference_evader))}
         # counters
         self.episodes_started = 0
         self.episodes_done = 0
@@ -283,6 +306,8 @@ class CoTraining:
             self.finished.append((int(info.outcome[lane]), int(self.game.step_count[lane]),
                                   float(self.payoff[0, lane]), float(self.payoff[1, lane]), int(self.queries[lane])))
         self.episodes_done += len(ended)
+        if self.opponents is not None and len(ended):  # whom each ended episode met (PFSP's win rates)
+            self.opponents.record_outcomes(ended, info.outcome)
         if len(self._start_episodes(ended)):
             self.obs = self.mediator.observations(step.pursuer_estimate, step.evader_estimate)
         else:
@@ -325,24 +350,111 @@ class CoTraining:
         return self.validations * self.config.training.validate_every < self.episodes_done
 
     def _validate_rows(self, count: bool = True) -> list[dict]:
+        """Play validation: ``validation/`` rows of the co-trained pair (:func:`validation_summary`) and, with
+        ``training.validation_reference_episodes``, the ``reference/`` rows (:meth:`_reference_summary`)."""
         tic = time.perf_counter()
+        co_trained, reference = self._play_validation()
+        self.phase_seconds["validation"] += time.perf_counter() - tic
+        self.validations += count
+        rows = [{"key": f"validation/{k}", "step": self.transitions, "episode": self.episodes_done, "value": v}
+                for k, v in validation_summary(co_trained, self.config.game.width).items()]
+        if reference is not None:
+            rows += [{"key": f"reference/{k}", "step": self.transitions, "episode": self.episodes_done, "value": v}
+                     for k, v in self._reference_summary(reference).items()]
+        return rows
+
+    def _play_pair(self):
+        """The validation seeds played by the validation pair, on separate memories, in ``evaluation.amp``."""
         pursuer, evader = self.validation_players["pursuer"], self.validation_players["evader"]
         with (self.pursuer.separate_memory(), self.evader.separate_memory(),
               autocast(self.device, self.config.evaluation.amp, "evaluation.amp")):  # the precision `peecctl eval` plays in
-            records = play_episodes(self.config, self.validation_seeds, pursuer, evader, deterministic=True,
+            return play_episodes(self.config, self.validation_seeds, pursuer, evader, deterministic=True,
+                                 pool=self.player_pool)
+
+    def _reference_blocks(self) -> list[tuple[str, int]]:
+        """(learner's role, how many reference players it meets) of validation against reference players."""
+        return [(role, len(self.validation_references[OTHER_ROLE[role]])) for role in self.learning]
+
+    def _play_validation(self):
+        """(co-trained records, reference records or None). Against reference players a block of lanes per
+        learner, the j-th lane of a block against the (j mod n)-th of its n reference players on validation
+        seed j // n, played in one batch with the co-trained pair's lanes (:class:`LaneMix`, as training mixes
+        them; a single learner's co-trained validation plays apart, against its frozen opponent)."""
+        count = self.config.training.validation_reference_episodes
+        if count == 0:
+            return self._play_pair(), None
+        mode = {"pursuer": VS_REFERENCE_EVADER, "evader": VS_REFERENCE_PURSUER}  # the lanes each learner plays
+        blocks = self._reference_blocks()
+        modes = np.concatenate([np.full(count * n, mode[role]) for role, n in blocks])
+        seeds = np.concatenate([np.repeat(episode_seeds(self.config.training.seed, count, VALIDATION), n)
+                                for _, n in blocks])
+        both = len(self.learning) == 2
+        co_trained = None if both else self._play_pair()
+        if both:  # the co-trained pair's lanes first
+            modes = np.concatenate([np.full(len(self.validation_seeds), CO_TRAINED), modes])
+            seeds = np.concatenate([self.validation_seeds, seeds])
+        learners = {role: self.validation_players[role] if role in self.learning else self.players[role]
+                    for role in ("pursuer", "evader")}  # a single learner's other player plays no lane here
+        mixes = {role: LaneMix(role, learner, {REFERENCE_MODE[role]: [p for _, p in self.validation_references[role]]},
+                               len(modes)) for role, learner in learners.items()}
+        for mix in mixes.values():
+            mix.modes = modes
+        with contextlib.ExitStack() as stack:
+            for learner in {id(p): p for p in (*learners.values(), self.pursuer, self.evader)}.values():
+                stack.enter_context(learner.separate_memory())
+            stack.enter_context(autocast(self.device, self.config.evaluation.amp, "evaluation.amp"))
+            records = play_episodes(self.config, seeds, mixes["pursuer"], mixes["evader"], deterministic=True,
                                     pool=self.player_pool)
-        self.phase_seconds["validation"] += time.perf_counter() - tic
-        self.validations += count
-        return [{"key": f"validation/{k}", "step": self.transitions, "episode": self.episodes_done, "value": v}
-                for k, v in validation_summary(records, self.config.game.width).items()]
+        if both:
+            split = len(self.validation_seeds)
+            co_trained, records = records.iloc[:split].reset_index(drop=True), records.iloc[split:].reset_index(drop=True)
+        return co_trained, records
+
+    def _reference_summary(self, records) -> dict[str, float]:
+        """``<role>_vs_<name>_P_win`` of each learner against each validation reference player
+        (``training.validation_reference_*``), their mean per role (the evader's: the P_win it concedes) and
+        ``score``, the mean of the pursuer's P_win and the evader's 1 - P_win (of the learners there are).
+        The reference players see the learner's observation layout in the batch, as in training's reference
+        lanes; the random-steering evader draws its steering from a hash of that observation, so its episodes
+        are other draws of the same player than the panel's (flee and the scripted pursuers play as there)."""
+        count = self.config.training.validation_reference_episodes
+        captured = (records["outcome"] == "capture").to_numpy()
+        values, scores, start = {}, [], 0
+        for role, n in self._reference_blocks():
+            block = captured[start:start + count * n]
+            start += count * n
+            names = [name for name, _ in self.validation_references[OTHER_ROLE[role]]]
+            for j, name in enumerate(names):
+                values[f"{role}_vs_{name}_P_win"] = float(block[j::n].mean())
+            values[f"{role}_P_win"] = float(np.mean([values[f"{role}_vs_{name}_P_win"] for name in names]))
+            scores.append(values[f"{role}_P_win"] if role == "pursuer" else 1.0 - values[f"{role}_P_win"])
+        values["score"] = float(np.mean(scores))
+        return values
+
+    def _load_averaged(self, keep: bool = True) -> None:
+        """The averaged players take this validation's policy (:meth:`policy_state_dict`), and (``keep``) the
+        learners' weights now join the snapshots it averages over (not the untrained ones of episode 0, which
+        have no checkpoint); nothing without weight averaging."""
+        if self.averaged is None:
+            return
+        state = self.policy_state_dict()["players"]
+        for role in self.learning:
+            self.averaged[role].load_policy_state_dict(state[role])
+        if not keep:
+            return
+        live = {role: clone_state(p.policy_state_dict()) for role, p in self.players.items()}
+        self.snapshots = [*(s for s in self.snapshots if s[0] < self.episodes_done),
+                          (self.episodes_done, live)][-self.config.training.policy_average:]
 
     def validate_untrained(self, sink: Sink) -> None:
         """Validate the untrained policies (episode 0), so every curve starts where learning did."""
+        self._load_averaged(keep=False)
         sink.log_metrics(self._validate_rows(count=False))
         self.validated_untrained = True
 
     def validate(self) -> list[dict]:
         """Play the validation episodes deterministically; metric rows of this validation."""
+        self._load_averaged()
         rows = self._validate_rows()
         step, episode = self.transitions, self.episodes_done
         rows += [{"key": f"train/{k}", "step": step, "episode": episode, "value": float(np.mean(v))}
@@ -397,9 +509,14 @@ class CoTraining:
     # -- checkpoints ------------------------------------------------------------------------------
 
     def policy_state_dict(self) -> dict:
-        """What evaluation needs: the weights of every player's acting networks."""
-        return {"version": STATE_VERSION, "episodes": self.episodes_done,
-                "players": {role: p.policy_state_dict() for role, p in self.players.items()}}
+        """What evaluation needs: the weights of every player's acting networks; with weight averaging
+        (``training.policy_average`` n) the mean of the weights now and at the last n - 1 validations before."""
+        players = {role: p.policy_state_dict() for role, p in self.players.items()}
+        n = self.config.training.policy_average
+        if n > 1:
+            earlier = [state for episodes, state in self.snapshots if episodes < self.episodes_done][-(n - 1):]
+            players = {role: average_states([*(e[role] for e in earlier), state]) for role, state in players.items()}
+        return {"version": STATE_VERSION, "episodes": self.episodes_done, "players": players}
 
     def state_dict(self) -> dict:
         """Everything that continues this run exactly: learners with their replays and rollouts,
@@ -419,6 +536,7 @@ class CoTraining:
                       "episode_starts": self.episode_starts.copy(), "obs_pursuer": self.obs[0].copy(),
                       "obs_evader": self.obs[1].copy()},
             "opponents": None if self.opponents is None else self.opponents.state_dict(),
+            "snapshots": [(episodes, clone_state(state)) for episodes, state in self.snapshots],
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -442,4 +560,5 @@ class CoTraining:
         self.obs = (np.array(lanes["obs_pursuer"]), np.array(lanes["obs_evader"]))
         if self.opponents is not None:
             self.opponents.load_state_dict(state["opponents"])
+        self.snapshots = [(int(episodes), snapshot) for episodes, snapshot in state.get("snapshots", [])]
 
