@@ -232,3 +232,24 @@ def test_the_report_shows_the_stored_panel_and_says_how_to_make_one(cli, store_c
     text = out.read_text()
     assert "## Against reference players" in text and "Learned pursuers, P_win" in text
     assert data["verdicts"][0]["sentence"] in text and f"`peecctl panel {other}" in text
+
+
+def test_the_report_scores_every_pursuer_against_the_common_pool_of_evaders(cli, store_copy, tmp_path):
+    db, (a, b) = store_copy
+    for r in (a, b):
+        assert cli("--db", db, "eval", r, "--episodes", EPISODES).exit_code == 0
+    result = cli("--db", db, "report", "--runs", f"{a},{b}", "--out", tmp_path / "before.md", "--json")
+    before = json.loads(result.stdout)["pool"]
+    assert before["rows"] == [] and len(before["missing"]) == 2 and before["hint"] == f"peecctl panel {a} {b} --db {db}"
+    assert "`peecctl panel " in (tmp_path / "before.md").read_text()
+    data = panel(cli, db, "--experiment", "x")
+    out = tmp_path / "report.md"
+    result = cli("--db", db, "report", "--runs", f"{a},{b}", "--out", out, "--json")
+    pool = json.loads(result.stdout)["pool"]
+    assert pool["missing"] == [] and len(pool["evaders"]) == 4  # both learned evaders, flee, random steering
+    wins = np.array(data["matrices"]["P_win"]["value"])
+    for i, row in enumerate(pool["rows"]):  # the panel's learned pursuers come first, in run order
+        assert row["own"] == pytest.approx(wins[i][i])
+        assert row["pool"] == pytest.approx(wins[i][:4].mean())  # every evader plays the same episodes
+    text = out.read_text()
+    assert "## Table 1 against a common pool of evaders" in text and "Kendall's tau —" in text

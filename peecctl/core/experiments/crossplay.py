@@ -266,7 +266,7 @@ class CrossplayResult:
         return np.array([[getattr(mv, what) for mv in row] for row in self.metrics[metric]], dtype=float)
 
 
-def _paired_mean(columns: Sequence[np.ndarray]) -> tuple[float, float]:
+def paired_mean(columns: Sequence[np.ndarray]) -> tuple[float, float]:
     """Mean over evaders of the per-episode win indicator, averaged over the (shared) episodes,
     with its 95% normal half-width across episodes (the evaders play the same seeds: paired)."""
     per_episode = np.mean(np.vstack(columns), axis=0)
@@ -274,6 +274,14 @@ def _paired_mean(columns: Sequence[np.ndarray]) -> tuple[float, float]:
     mean = math.fsum(per_episode) / n
     ci = 1.959963984540054 * float(per_episode.std(ddof=1)) / math.sqrt(n) if n >= 2 else math.nan
     return mean, ci
+
+
+def rank_agreement(a: Sequence[float], b: Sequence[float]) -> float:
+    """Kendall's tau (tau-b) between two orders of the same pursuers; NaN with fewer than 3 or no variation."""
+    if len(a) < 3:
+        return math.nan
+    with np.errstate(all="ignore"):
+        return float(kendalltau(a, b).statistic)
 
 
 def _ranks(values: Sequence[float]) -> list[int]:
@@ -297,8 +305,8 @@ def analyze_crossplay(played: Crossplay) -> CrossplayResult:
     rows = []
     for i, run in enumerate(runs):
         own = metrics["P_win"][i][i]
-        foreign, foreign_ci = _paired_mean([wins[i][j] for j in range(k) if j != i])
-        overall, overall_ci = _paired_mean(wins[i])
+        foreign, foreign_ci = paired_mean([wins[i][j] for j in range(k) if j != i])
+        overall, overall_ci = paired_mean(wins[i])
         rows.append({"pursuer": run.label, "run": run.run_id, "own": own.value, "own_ci95": own.ci95,
                      "foreign_mean": foreign, "foreign_ci95": foreign_ci, "own_minus_foreign": own.value - foreign,
                      "all_mean": overall, "all_ci95": overall_ci})
@@ -307,7 +315,7 @@ def analyze_crossplay(played: Crossplay) -> CrossplayResult:
     summary["rank_own"] = _ranks(summary["own"].tolist())
     evaders = []
     for j, run in enumerate(runs):
-        against, against_ci = _paired_mean([wins[i][j] for i in range(k) if i != j])
+        against, against_ci = paired_mean([wins[i][j] for i in range(k) if i != j])
         evaders.append({"evader": run.label, "run": run.run_id, "own_pursuer": metrics["P_win"][j][j].value,
                         "foreign_pursuers": against, "foreign_ci95": against_ci})
     evaders = pd.DataFrame(evaders)
@@ -317,10 +325,7 @@ def analyze_crossplay(played: Crossplay) -> CrossplayResult:
         ranked = sorted(range(k), key=lambda i: (-summary[column].iloc[i], i))
         return [runs[i].label for i in ranked]
 
-    tau = math.nan
-    if k >= 3:
-        with np.errstate(all="ignore"):
-            tau = float(kendalltau(summary["all_mean"], summary["own"]).statistic)
+    tau = rank_agreement(summary["all_mean"].tolist(), summary["own"].tolist())
     return CrossplayResult(played, metrics, summary, evaders, order("all_mean"), order("own"), tau)
 
 

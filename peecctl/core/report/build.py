@@ -20,6 +20,7 @@ from peecctl.core.report.data import Model, Report
 from peecctl.core.report.dynamics import training_dynamics, validation_curves
 from peecctl.core.report.exploitability import exploitability
 from peecctl.core.report.panel import reference_panels
+from peecctl.core.report.pool import common_pool
 from peecctl.core.report.seeds import configurations, seed_summary
 from peecctl.core.report.selection import choose_eval_set, eval_set_summary, resolve_reference
 from peecctl.core.report.table1 import summary_sentences
@@ -163,4 +164,5 @@ def build_report(
         curves=curves, episodes=episodes, eval_set=common_set, notes=notes, source=display_url(store.url),
         title=title, alpha=alpha, ablation=ablation, dynamics=dynamics, seeds=seeds,
         panels=reference_panels(store, models), exploitability=exploitability(store, models),
+        pool=common_pool(store, models, [] if seeds is None else [(g.label, g.runs) for g in seeds.groups]),
     )

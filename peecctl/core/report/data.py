@@ -15,6 +15,7 @@ if TYPE_CHECKING:
     from peecctl.core.report.dynamics import Dynamics
     from peecctl.core.report.exploitability import Exploitability
     from peecctl.core.report.panel import ReferencePanels
+    from peecctl.core.report.pool import CommonPool
     from peecctl.core.report.seeds import SeedSummary
 
 
@@ -64,6 +65,7 @@ class Report:
         alpha: FDR level of the significance marks.
         panels: each run's stored reference panel (``peecctl panel``), or the runs without one.
         exploitability: each run's stored best responses (``peecctl exploit``), or the runs without.
+        pool: each pursuer against the common pool of evaders (stored ``peecctl panel`` cells).
     """
 
     models: list[Model]
@@ -83,3 +85,4 @@ class Report:
     seeds: SeedSummary | None = None
     panels: ReferencePanels | None = None
     exploitability: Exploitability | None = None
+    pool: CommonPool | None = None

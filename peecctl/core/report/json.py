@@ -19,6 +19,7 @@ from peecctl.core.report.figures import (
     TRAJECTORIES_FIGURE,
 )
 from peecctl.core.report.panel import panels_json
+from peecctl.core.report.pool import pool_json
 from peecctl.core.report.seeds import seeds_json
 
 #: The parts after Table 1's keys, in order: (key, builder); a builder returns None when the
@@ -29,6 +30,7 @@ JSON_PARTS: tuple[tuple[str, Callable[[Report], Any]], ...] = (
     ("dynamics", dynamics_json),
     ("seeds", seeds_json),
     ("panel", panels_json),
+    ("pool", pool_json),
     ("exploitability", exploitability_json),
 )
 

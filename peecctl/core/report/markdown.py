@@ -27,6 +27,7 @@ from peecctl.core.report.figures import (
 )
 from peecctl.core.report.output import check_output, figure_links, make_figures_dir, write_text
 from peecctl.core.report.panel import panel_section
+from peecctl.core.report.pool import pool_section
 from peecctl.core.report.seeds import seeds_section
 from peecctl.core.report.table1 import significance_section, summary_section, table1_section
 
@@ -82,6 +83,7 @@ SECTIONS: tuple[Section, ...] = (
     significance_section,
     summary_section,
     panel_section,
+    pool_section,
     exploitability_section,
     seeds_section,
     dynamics_lines,
