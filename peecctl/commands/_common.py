@@ -20,6 +20,10 @@ from peecctl.core.foundation.threads import torch_threads
 #: Width of tables written to a pipe or file (a terminal uses its own width).
 WIDE_OUTPUT = 200
 
+#: The --checkpoint option's help, one text for every command that takes it.
+CHECKPOINT_HELP = ("latest, best (the end of the best run of training.best_window validations by reference/score, "
+                   "else by validation P_win; docs/training.md) or a number of training episodes")
+
 
 @dataclass
 class AppState:

@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from peecctl.commands._common import (
+    CHECKPOINT_HELP,
     DbOption,
     JsonFlag,
     check_held_out,
@@ -29,7 +30,7 @@ def crossplay(
     runs: Annotated[str | None, typer.Option("--runs", metavar="R1,R2,...", help="Only these runs (ids, prefixes or names; of --experiment when both are given).")] = None,
     episodes: Annotated[int | None, typer.Option("--episodes", help="Held-out episodes per pair (default: evaluation.episodes, 500).")] = None,
     eval_seed: Annotated[int | None, typer.Option("--eval-seed", help="The evaluation seed (default: evaluation.seed).")] = None,
-    checkpoint: Annotated[str, typer.Option("--checkpoint", help="latest, best (highest validation P_win) or a number of training episodes, for every run.")] = "latest",
+    checkpoint: Annotated[str, typer.Option("--checkpoint", help=CHECKPOINT_HELP + " (for every run)")] = "latest",
     force: Annotated[bool, typer.Option("--force", help="Play every pair again even when its records are stored (replaces them).")] = False,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "cpu",
     out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.md", help="Write a markdown report; the heat map goes to <stem>_files/ beside it.")] = None,

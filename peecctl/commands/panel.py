@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from peecctl.commands._common import (
+    CHECKPOINT_HELP,
     DbOption,
     JsonFlag,
     check_held_out,
@@ -32,7 +33,7 @@ def panel(
     episodes: Annotated[int | None, typer.Option("--episodes", help="Held-out episodes per cell (default: evaluation.episodes, 500).")] = None,
     eval_seed: Annotated[int | None, typer.Option("--eval-seed", help="The evaluation seed (default: evaluation.seed).")] = None,
     ks: Annotated[str, typer.Option("--ks", metavar="K1,K2,...", help="Query periods of the scripted reference pursuers (0: never queries).")] = DEFAULT_KS,
-    checkpoint: Annotated[str, typer.Option("--checkpoint", help="latest, best (highest validation P_win) or a number of training episodes, for every run.")] = "latest",
+    checkpoint: Annotated[str, typer.Option("--checkpoint", help=CHECKPOINT_HELP + " (for every run)")] = "latest",
     force: Annotated[bool, typer.Option("--force", help="Play every cell again even when its records are stored (replaces them).")] = False,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")] = "cpu",
     out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.md", help="Write a markdown report; the heat map goes to <stem>_files/ beside it.")] = None,

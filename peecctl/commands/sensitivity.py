@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from peecctl.commands._common import (
+    CHECKPOINT_HELP,
     DbOption,
     JsonFlag,
     check_held_out,
@@ -31,7 +32,7 @@ app = typer.Typer(
 Runs = Annotated[list[str], typer.Argument(metavar="RUNS...", help="Runs: ids, unique id prefixes or names.")]
 Episodes = Annotated[int | None, typer.Option("--episodes", help="Held-out episodes per value (default: evaluation.episodes, 500).")]
 EvalSeed = Annotated[int | None, typer.Option("--eval-seed", help="The evaluation seed (default: evaluation.seed).")]
-Checkpoint = Annotated[str, typer.Option("--checkpoint", help="latest, best (highest validation P_win) or a number of training episodes.")]
+Checkpoint = Annotated[str, typer.Option("--checkpoint", help=CHECKPOINT_HELP)]
 Force = Annotated[bool, typer.Option("--force", help="Evaluate again even when the evaluation set is stored (replaces it).")]
 Device = Annotated[str, typer.Option("--device", help="cpu, cuda or auto.")]
 Out = Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.md", help="Write a markdown report; figures go to <stem>_files/ beside it.")]
