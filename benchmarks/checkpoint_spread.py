@@ -78,7 +78,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+")
     parser.add_argument("--db", default="runs.db")
-    parser.add_argument("--checkpoints", default=None, help="training episodes, comma-separated (default: the last 4)")
+    parser.add_argument("--checkpoints", default=None,
+                        help="training episodes, comma-separated, each the nearest stored checkpoint (default: the last 4)")
     parser.add_argument("--episodes", type=int, default=500)
     parser.add_argument("--average", type=int, default=1, help="rows of the mean of this many checkpoints")
     parser.add_argument("--json", action="store_true")
@@ -91,7 +92,10 @@ def main() -> None:
     for name in args.runs:
         run_id = store.resolve_run(name)
         steps = sorted(int(s) for s in store.artifacts(run_id, kind="checkpoint")["step"].dropna())
-        chosen = [int(c) for c in args.checkpoints.split(",")] if args.checkpoints else steps[-4:]
+        # each listed episode count names the stored checkpoint nearest to it (validations land a few
+        # episodes past their multiple: 17,001 for 17,000)
+        chosen = ([min(steps, key=lambda s, c=int(c): abs(s - c)) for c in args.checkpoints.split(",")]
+                  if args.checkpoints else steps[-4:])
         if args.average > 1:
             rows = [averaged_row(store, run_id, c, steps, args.average, args.episodes) for c in chosen]
             best = None
