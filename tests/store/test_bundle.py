@@ -70,7 +70,7 @@ def _views(cli, db, pages: bool = True) -> dict:
     views["panel"] = cli.json(*_at(db), "panel", "first", "--episodes", "6", "--ks", "40")
     with tempfile.TemporaryDirectory() as out:
         views["report"] = cli.json(*_at(db), "report", "--experiment", "moved", "--out", Path(out) / "report.md")
-    for part in ("panel", "exploitability"):
+    for part in ("panel", "exploitability", "pool"):
         views["report"][part].pop("hint")  # a command with this store's --db in it
     # where the store, its files and the report are: the rest is the same in every store
     return json.loads(json.dumps(views).replace(artifacts, "ARTIFACTS").replace(str(db), "DB").replace(out, "OUT"))
