@@ -172,9 +172,7 @@ class LaneMix:
                        for mode, players in self.others.items()
                        for lanes, player in zip(shares(modes == mode, len(players)), players, strict=True)
                        if lanes.any()]
-        own = np.flatnonzero(~np.isin(modes, list(self.others)))  # the learner's lanes
-        self._learner_plays = len(own) > 0  # none: a single learner's other player, never computed
-        self._own = LaneSubset.of(own, count)
+        self._own_lanes()
 
     def _players(self):
         return [self.learner, *(player for players in self.others.values() for player in players)]
@@ -193,14 +191,17 @@ class LaneMix:
         lanes = np.asarray(lanes, dtype=np.int64)
         for player in self._players():
             player.keep_lanes(lanes)
-        count = len(lanes)
-        self._lanes = [(mask[lanes], player, LaneSubset.of(np.flatnonzero(mask[lanes]), count))
+        self._lanes = [(mask[lanes], player, LaneSubset.of(np.flatnonzero(mask[lanes]), len(lanes)))
                        for mask, player, _ in self._lanes if mask[lanes].any()]
         self._modes = self._modes[lanes]
         self._assigned = self._modes.copy()
+        self._own_lanes()
+
+    def _own_lanes(self) -> None:
+        """The learner's lanes: those whose mode no other player takes."""
         own = np.flatnonzero(~np.isin(self._modes, list(self.others)))
-        self._learner_plays = len(own) > 0
-        self._own = LaneSubset.of(own, count)
+        self._learner_plays = len(own) > 0  # none: a single learner's other player, never computed
+        self._own = LaneSubset.of(own, len(self._modes))
 
     def estimate(self, inputs: dict) -> OpponentEstimate | None:
         own = None

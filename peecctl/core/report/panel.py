@@ -48,9 +48,18 @@ class ReferencePanels:
     hint: str = ""                                                  # the command that makes them
 
 
-def _panel_of(store, model: Model) -> PanelResult | None:
+def latest_held_out(model: Model) -> EvalSetId | None:
+    """The report row's evaluation set when it is a held-out set of the run's latest checkpoint (the stored
+    panel and cross-play cells are named after it), else None."""
     held_out = EvalSetId.read(model.eval_set)
     if held_out is None or held_out.kind != "heldout" or held_out.checkpoint is not None:
+        return None
+    return held_out
+
+
+def _panel_of(store, model: Model) -> PanelResult | None:
+    held_out = latest_held_out(model)
+    if held_out is None:
         return None
     base = held_out.with_(kind="panel")
     stored = set(store.eval_sets(model.run_id)["eval_set"])

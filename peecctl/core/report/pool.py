@@ -20,9 +20,9 @@ import numpy as np
 
 from peecctl.core.analysis.metrics import episode_values, format_value
 from peecctl.core.experiments.crossplay import paired_mean, rank_agreement
-from peecctl.core.experiments.evalsets import EvalSetId
 from peecctl.core.report.cells import table_row
 from peecctl.core.report.data import Model, Report
+from peecctl.core.report.panel import latest_held_out
 from peecctl.core.simulation.reference import REFERENCE_EVADERS, reference_label
 
 
@@ -59,8 +59,8 @@ class CommonPool:
 def _pool_sets(model: Model, others: Sequence[Model]) -> dict[str, tuple[str, str]] | None:
     """The pool's evader -> (owner run, evaluation set) of ``model``'s pursuer against it; None when the
     model's numbers are not a latest held-out set (the cells are named after it)."""
-    held_out = EvalSetId.read(model.eval_set)
-    if held_out is None or held_out.kind != "heldout" or held_out.checkpoint is not None:
+    held_out = latest_held_out(model)
+    if held_out is None:
         return None
     sets = {other.label: (model.run_id, model.eval_set if other.run_id == model.run_id
                           else str(held_out.with_(kind="crossplay", evader=other.run_id))) for other in others}
