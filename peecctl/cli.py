@@ -15,6 +15,7 @@ from peecctl.commands import db as db_cmd
 from peecctl.commands import exploit as exploit_cmd
 from peecctl.commands import panel as panel_cmd
 from peecctl.commands import report as report_cmd
+from peecctl.commands import reproduce as reproduce_cmd
 from peecctl.commands import train as train_cmd
 from peecctl.commands._common import AppState
 from peecctl.core.foundation.errors import PeecError
@@ -78,6 +79,7 @@ app.command("eval")(eval_cmd.evaluate_run)
 app.command("crossplay")(crossplay_cmd.crossplay)
 app.command("panel")(panel_cmd.panel)
 app.command("exploit")(exploit_cmd.exploit)
+app.command("reproduce")(reproduce_cmd.reproduce)
 app.add_typer(sensitivity.app, name="sensitivity")
 app.add_typer(ablate.app, name="ablate")
 app.command("export")(transfer.export)

@@ -1,0 +1,303 @@
+"""``peecctl reproduce``: SPEC 8's protocol in one command (the plan, the sweep, the analyses).
+
+The plan lives in :mod:`peecctl.core.experiments.reproduce`, its estimates in
+:mod:`peecctl.core.experiments.rates`, the analyses after the training in
+:mod:`peecctl.core.experiments.reproduce_steps`; this module parses the options, prints the plan
+(``--dry-run``) or runs it: the training jobs as one sweep on the chosen executor (``--resume``
+skips the finished ones), then every analysis part, each reusing what the store holds.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+import typer
+
+from peecctl.commands._common import (
+    JsonFlag,
+    SetOverrides,
+    check_held_out,
+    open_store,
+    print_json,
+    render,
+    resolve_device,
+)
+from peecctl.core.foundation.errors import UsageError
+
+PARTS_HELP = ("table1, ablate-opponent-model, ablate-lstm, sensitivity, uncertainty, panel, exploit "
+              "(default: all; a part that needs Table 1's runs adds them)")
+
+
+def reproduce(
+    ctx: typer.Context,
+    budget: Annotated[str, typer.Option("--budget", help="quick (the quick profile), default (20,000 episodes of the default recipe) or paper (--profile paper).")] = "quick",
+    seeds: Annotated[str | None, typer.Option("--seeds", metavar="S1,S2,...", help="Training seeds (default: SPEC 8's least, 0-4 at the quick budget, 0-2 at the others).")] = None,
+    only: Annotated[str | None, typer.Option("--only", metavar="PART,...", help=PARTS_HELP)] = None,
+    executor: Annotated[str, typer.Option("--executor", help="local (processes of this machine) or ray.")] = "local",
+    workers: Annotated[int | None, typer.Option("--workers", help="--executor local: processes (default: the machine's cores).")] = None,
+    address: Annotated[str | None, typer.Option("--address", help="--executor ray: the cluster's address (default: start a local Ray).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue a plan that stopped: finished jobs are kept, unfinished ones continue from their last validation.")] = False,
+    eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="Held-out episodes of every evaluation (SPEC: 500).")] = 500,
+    set_: SetOverrides = None,
+    experiment: Annotated[str | None, typer.Option("--experiment", help="The experiment of the training jobs (default: reproduce-BUDGET).")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the plan (its jobs, analyses and estimated time) and change nothing.")] = False,
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto (every worker).")] = "cpu",
+    db: Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Train and measure everything SPEC 8's protocol asks, at one budget, on several seeds.
+
+    Table 1 (SHADOW and the 11 baselines, each with its co-trained evader), both ablations, the
+    r_sh and rho sweeps and the uncertainty analysis of SHADOW and the best baseline, the panel
+    of every trained run, and best responses to SHADOW's players. The training jobs are one
+    sweep in the experiment reproduce-BUDGET; a configuration two parts share trains once.
+    """
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.executors import check_executor, parse_seeds
+    from peecctl.core.experiments.reproduce import (
+        EXPLOIT_PROFILE,
+        MIN_SEEDS,
+        SHADOW,
+        parse_budget,
+        parse_parts,
+        plan_reproduction,
+    )
+
+    budget = parse_budget(budget)
+    parts = parse_parts(only)
+    seed_list = parse_seeds(seeds)
+    if seed_list is not None and not seed_list:
+        raise UsageError("--seeds is empty: give at least one seed, e.g. --seeds 0,1,2")
+    seed_list = list(range(MIN_SEEDS[budget])) if seed_list is None else seed_list
+    check_executor(executor, workers=workers, address=address)
+    check_held_out(eval_episodes, None, episodes_option="--eval-episodes")
+    device = resolve_device(device)
+    plan = plan_reproduction(budget, seed_list, parts, budget_config(budget, set_), eval_episodes=eval_episodes,
+                             device=device, experiment=experiment)
+    if dry_run:
+        store = _existing_store(ctx, db)
+        _print_plan(plan, store, as_json)
+        return
+    _run(ctx, plan, executor=executor, workers=workers, address=address, resume=resume, device=device, db=db,
+         as_json=as_json, exploit_base=budget_config(EXPLOIT_PROFILE, set_)({"name": SHADOW}))
+
+
+def budget_config(budget: str, overrides: list[str] | None = None):
+    """budget -> ``method -> config``: SPEC's defaults, the budget's profile, ``--set``, then the method."""
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.commands.train import training_config
+    from peecctl.core.experiments.reproduce import BUDGETS
+
+    profile = BUDGETS[budget]
+    return lambda method: training_config(profile, None, overrides, None, None, method)
+
+
+def _existing_store(ctx: typer.Context, db: str | None):
+    """The store when there is one (a dry run creates none), else None."""
+    try:
+        return open_store(ctx, db)
+    except UsageError:
+        return None
+
+
+def _hours(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "unknown"
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
+
+
+def plan_estimates(plan, store) -> tuple[list[dict], list[dict], dict]:
+    """(job rows, analysis rows, totals) of the plan with their estimated seconds on this machine."""
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.rates import Rates, store_seconds
+    from peecctl.core.experiments.reproduce import EXPLOIT_PROFILE, SHADOW
+    from peecctl.core.foundation.machine import cpu_kind
+
+    kind = cpu_kind()
+    finished: dict[str, str] = {}
+    measured: dict[str, float] = {}
+    if store is not None:
+        measured = store_seconds(store, plan.experiment)
+        if plan.experiment in set(store.experiments()["name"]):
+            runs = store.runs(experiment=plan.experiment, status="FINISHED")
+            finished = dict(zip(runs["name"], runs["id"], strict=True))
+    rates = Rates(kind, plan.budget, measured)
+    exploit_rates = Rates(kind, EXPLOIT_PROFILE)
+    jobs = []
+    for planned in plan.jobs:
+        estimate = rates.job(planned.configuration, planned.job.peec_config())
+        done = planned.job.name in finished
+        jobs.append({"job": planned.job.name, "parts": ", ".join(f"{p}: {row}" for p, row in planned.uses),
+                     "status": "FINISHED" if done else "to do", "seconds": 0.0 if done else estimate.seconds,
+                     "estimate_s": estimate.seconds, "source": estimate.source})
+    analyses = []
+    for step in plan.analyses:
+        play = rates.held_out(step.held_out_episodes)
+        seconds, source = play.seconds, play.source
+        if step.best_responses:
+            response = exploit_rates.job(SHADOW, budget_config(EXPLOIT_PROFILE)({"name": SHADOW}))
+            seconds += step.best_responses * response.seconds
+            source = f"{play.source}; best responses: {response.source}"
+        analyses.append({"part": step.part, "what": step.text, "held_out_episodes": step.held_out_episodes,
+                         "best_responses": step.best_responses, "seconds": seconds, "source": source})
+    total = sum(j["seconds"] for j in jobs) + sum(a["seconds"] for a in analyses)
+    totals = {"cpu_kind": kind, "machine": rates.machine, "jobs": len(jobs),
+              "jobs_finished": sum(j["status"] == "FINISHED" for j in jobs), "seconds": total}
+    return jobs, analyses, totals
+
+
+def _print_plan(plan, store, as_json: bool) -> None:
+    jobs, analyses, totals = plan_estimates(plan, store)
+    if as_json:
+        print_json({"budget": plan.budget, "seeds": list(plan.seeds), "parts": list(plan.parts),
+                    "added": {k: list(v) for k, v in plan.added.items()}, "experiment": plan.experiment,
+                    "jobs": jobs, "analyses": analyses, "totals": totals, "notes": plan.notes})
+        return
+    render([{**j, "seconds": _hours(j["seconds"]) if j["status"] != "FINISHED" else "-"} for j in jobs],
+           as_json=False, title=f"training jobs of experiment {plan.experiment} ({plan.budget} budget, seeds "
+           f"{', '.join(str(s) for s in plan.seeds)})", columns=["job", "parts", "status", "seconds", "source"],
+           whole=("job",))
+    render([{**a, "seconds": _hours(a["seconds"])} for a in analyses], as_json=False, title="then",
+           columns=["part", "what", "seconds", "source"])
+    for part, needers in plan.added.items():
+        typer.echo(f"note: {part} added: {', '.join(needers)} need(s) its runs")
+    for note in plan.notes:
+        typer.echo(f"note: {note}")
+    unknown = [j["job"] for j in jobs if j["status"] != "FINISHED" and not math.isfinite(j["seconds"])]
+    machine = totals["machine"] or "no measured rates for this kind"
+    typer.echo(f"{totals['jobs']} training jobs ({totals['jobs_finished']} finished), {len(analyses)} analyses: about "
+               f"{_hours(totals['seconds'])} of this machine ({totals['cpu_kind']}: {machine})"
+               + (f"; {len(unknown)} job(s) of unknown cost not counted" if unknown else ""))
+
+
+def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, exploit_base) -> None:
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.executors import (
+        SweepInterrupted,
+        make_executor,
+        plan_sweep,
+        run_sweep,
+    )
+
+    store = open_store(ctx, db, create=True)
+    jobs = plan.sweep()
+    plan_sweep(store, plan.experiment, jobs, resume)  # refuse a clash before any worker starts
+    with make_executor(executor, workers=workers, address=address) as pool:
+        if pool.notice and not any(job.peec_config().training.torch_threads for job in jobs):
+            typer.echo(pool.notice, err=True)
+        try:
+            summaries = run_sweep(store, plan.experiment, jobs, pool, resume=resume, progress=True)
+            failed = [s for s in summaries if s["status"] != "FINISHED"]
+            out = {"experiment": plan.experiment, "jobs": summaries}
+            if not as_json:
+                rows = [{**s, "status": s["status"] + (" (kept)" if s.get("skipped") else "")} for s in summaries]
+                render(rows, as_json=False, title=f"experiment {plan.experiment}",
+                       columns=["job", "run", "status", "resumed_from", "seconds", "P_win", "P_shot", "C_ratio",
+                                "error"])
+            out.update(_analyses(store, plan, pool, device=device, resume=resume, as_json=as_json,
+                                 exploit_base=exploit_base))
+        except SweepInterrupted as stop:
+            typer.echo(f"{stop}: the unfinished runs are KILLED; `peecctl reproduce` with the same options and "
+                       "--resume continues", err=True)
+            raise typer.Exit(130) from None
+    if as_json:
+        print_json(out)
+    unfinished = failed + out.get("best_responses_unfinished", [])
+    if unfinished:
+        typer.echo(f"{len(unfinished)} job(s) did not finish (see `peecctl runs show RUN`); the analyses used the "
+                   "finished ones; `--resume` reruns the others", err=True)
+        raise typer.Exit(1)
+
+
+def _analyses(store, plan, pool, *, device, resume, as_json, exploit_base) -> dict:
+    """Every analysis part of the plan on its finished runs; returns their JSON parts."""
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.commands._common import set_threads
+    from peecctl.core.experiments.executors import run_sweep
+    from peecctl.core.experiments.exploit import exploit_experiment
+    from peecctl.core.experiments.reproduce_steps import (
+        best_baseline,
+        finished_runs,
+        plan_best_responses,
+        run_exploit,
+        run_panel,
+        run_sensitivity,
+        run_uncertainty,
+        table1_values,
+    )
+    from peecctl.core.report.exploit_page import exploit_json
+    from peecctl.core.report.panel_page import panel_json
+    from peecctl.core.report.sensitivity_page import sweep_json, uncertainty_json
+
+    announce = None if as_json else (lambda text: typer.echo(text, err=True))
+    common = {"device": device, "prepare": set_threads, "announce": announce}
+    finished = finished_runs(store, plan)
+    parts = {step.part for step in plan.analyses}
+    out: dict = {}
+    best = None
+    if plan.jobs_of("table1"):
+        values = table1_values(store, plan, finished, **common)
+        out["table1"] = values.to_dict("records")
+        if parts & {"sensitivity", "uncertainty"}:
+            best = best_baseline(values)
+            out["best_baseline"] = best
+        if not as_json and len(values):
+            _print_table1(values, best)
+    if "panel" in parts:
+        result = run_panel(store, plan, finished, **common)
+        if result is not None:
+            out["panel"] = panel_json(result)
+            if not as_json:
+                for verdict in result.verdicts:
+                    typer.echo(verdict.sentence())
+    if "sensitivity" in parts:
+        result = run_sensitivity(store, plan, finished, best, **common)
+        if result is not None:
+            out["sensitivity"] = {"models": list(result.models),
+                                  **{name: sweep_json(sweep) for name, sweep in result.sweeps.items()}}
+            if not as_json:
+                for name, sweep in result.sweeps.items():
+                    rows = [{"sweep": name, "metric": r["metric"], "model": r["model"], "slope": r["slope"],
+                             "FDR p": r["p_fdr"]} for r in sweep.regressions.to_dict("records")]
+                    render(rows, as_json=False, title=f"sensitivity: {name}")
+    if "uncertainty" in parts:
+        results, notes = run_uncertainty(store, plan, finished, best, **common)
+        out["uncertainty"] = {"runs": [uncertainty_json(r) for r in results.values()], "notes": notes}
+        if not as_json:
+            rows = [{"run": run_id, "model": r.info.label, "kind": t["model"], "slope": t["slope"], "FDR p": t["p_fdr"]}
+                    for run_id, r in results.items() for t in r.trend.to_dict("records")]
+            render(rows, as_json=False, title="uncertainty: sigma against the step before a query / a control step")
+            for note in notes:
+                typer.echo(f"note: {note}", err=True)
+    if "exploit" in parts:
+        targets = plan_best_responses(store, plan, finished, exploit_base, device=device)
+        summaries, unfinished = {}, []
+        for run_id, (_, responses) in targets.items():
+            done = run_sweep(store, exploit_experiment(run_id), [r.job for r in responses], pool, resume=True,
+                             progress=not as_json)
+            summaries[run_id] = done
+            unfinished += [s for s in done if s["status"] != "FINISHED"]
+        results = run_exploit(store, targets, summaries, episodes=plan.eval_episodes, **common)
+        out["exploit"] = {run_id: exploit_json(r) for run_id, r in results.items()}
+        out["best_responses_unfinished"] = unfinished
+        if not as_json:
+            for run_id, result in results.items():
+                for part in result.roles:
+                    bound = part.bound
+                    typer.echo(f"exploit {run_id}: the frozen {part.frozen}'s bound is {bound['response']}, P_win "
+                               f"{bound['P_win']:.3f}, gain {bound['gain']:+.3f} over its own opponent")
+    return out
+
+
+def _print_table1(values, best) -> None:
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.analysis.stats import iqm
+
+    rows = []
+    for configuration, group in values.groupby("configuration", sort=False):
+        rows.append({"configuration": configuration + (" (best baseline)" if configuration == best else ""),
+                     "seeds": len(group), **{m: iqm(group[m].dropna().to_numpy(dtype=float))
+                                             if group[m].notna().any() else None
+                                             for m in ("P_win", "P_shot", "P_timeout", "C_ratio")}})
+    render(rows, as_json=False, title="Table 1: IQM over seeds of each run's held-out mean")

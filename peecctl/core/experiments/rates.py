@@ -1,0 +1,97 @@
+"""What the protocol's work costs here: seconds of a training job and of held-out play, measured.
+
+An estimate comes from, in this order:
+
+1. the store: the median wall seconds (start to end) of the FINISHED runs of the plan's
+   experiment trained with the same configuration up to the seed, whichever machine ran them;
+2. ``rates.toml`` beside this module: seconds measured on a 2-core machine of this CPU kind
+   (:func:`peecctl.core.foundation.machine.cpu_kind`), each cited in docs/performance.md; a
+   configuration the file does not list is estimated at SHADOW's seconds of its budget;
+3. nothing: the estimate is unknown, and says so.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from dataclasses import dataclass
+from importlib import resources
+
+import pandas as pd
+import tomllib
+
+from peecctl.core.foundation.config import config_hash, from_dict, from_stored
+
+RATES_FILE = "rates.toml"
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Seconds (NaN: unknown) and where they come from."""
+
+    seconds: float
+    source: str
+
+    @property
+    def known(self) -> bool:
+        return math.isfinite(self.seconds)
+
+
+def shipped_rates() -> dict:
+    """``rates.toml``: CPU kind -> {"machine": text, budget -> {"job": {configuration: s}, "held_out_per_1000": s}}."""
+    text = (resources.files("peecctl.core.experiments") / RATES_FILE).read_text()
+    return tomllib.loads(text)
+
+
+def recipe_key(config) -> str:
+    """A config's hash with its seed set to 0: the runs of one configuration share it."""
+    return config_hash(from_dict({"training": {"seed": 0}}, config))
+
+
+def store_seconds(store, experiment: str | None = None) -> dict[str, float]:
+    """recipe key -> median wall seconds (``duration_s``) of the store's FINISHED runs (of
+    ``experiment`` when given)."""
+    runs = store.runs(experiment=experiment, status="FINISHED") if experiment is None or experiment in set(
+        store.experiments()["name"]) else pd.DataFrame()
+    found: dict[str, list[float]] = {}
+    for row in runs.to_dict("records"):
+        seconds = row.get("duration_s")
+        if seconds is None or not math.isfinite(float(seconds)):
+            continue
+        record = store.run(row["id"])
+        try:
+            key = recipe_key(from_stored(record["config"], record.get("config_schema")))
+        except Exception:  # a run whose config this version cannot read says nothing about these jobs
+            continue
+        found.setdefault(key, []).append(float(seconds))
+    return {k: statistics.median(v) for k, v in found.items()}
+
+
+class Rates:
+    """Estimates for one budget on one CPU kind, from the store's runs and the shipped table."""
+
+    def __init__(self, kind: str, budget: str, measured: dict[str, float] | None = None, table: dict | None = None):
+        self.kind, self.budget = kind, budget
+        self.measured = measured or {}
+        table = shipped_rates() if table is None else table
+        self.machine = table.get(kind, {}).get("machine")
+        self.table = table.get(kind, {}).get(budget, {})
+
+    def job(self, configuration: str, config) -> Estimate:
+        """One training job of ``configuration`` (its name in the plan) with ``config``."""
+        key = recipe_key(config)
+        if key in self.measured:
+            return Estimate(self.measured[key], "this store's finished runs of it")
+        jobs = self.table.get("job", {})
+        if configuration in jobs:
+            return Estimate(float(jobs[configuration]), f"measured on {self.kind}")
+        if "shadow" in jobs:
+            return Estimate(float(jobs["shadow"]), f"SHADOW's, measured on {self.kind} (this configuration not)")
+        return Estimate(math.nan, f"not measured on {self.kind} at the {self.budget} budget")
+
+    def held_out(self, episodes: int) -> Estimate:
+        """Playing ``episodes`` held-out episodes."""
+        rate = self.table.get("held_out_per_1000")
+        if rate is None:
+            return Estimate(math.nan, f"not measured on {self.kind} at the {self.budget} budget")
+        return Estimate(float(rate) * episodes / 1000.0, f"measured on {self.kind}")

@@ -1,0 +1,203 @@
+"""The analyses of a reproduction plan after its training (:mod:`peecctl.core.experiments.reproduce`).
+
+Each step reads the plan's FINISHED runs and reuses what the store holds: a held-out evaluation
+set, a panel cell or a best response already there is not played or trained again, so a plan
+stopped in an analysis continues where it stopped. The steps:
+
+- :func:`table1_values`: each Table 1 run's held-out metrics (SPEC 6), one row per run;
+  :func:`best_baseline`: the baseline with the highest IQM P_win over seeds;
+- :func:`run_panel`: every run's players against the reference players (its own pair too);
+- :func:`run_sensitivity`: the r_sh and rho sweeps of SHADOW and the best baseline;
+- :func:`run_uncertainty`: the sigma analysis of the same runs' held-out records;
+- :func:`plan_best_responses` / :func:`run_exploit`: best responses to each SHADOW run's players.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import pandas as pd
+
+from peecctl.core.analysis.metrics import compute_metrics
+from peecctl.core.analysis.stats import iqm
+from peecctl.core.experiments.exploit import (
+    BestResponse,
+    ExploitResult,
+    analyze_exploit,
+    collect_exploit,
+    exploit_experiment,
+    plan_exploit,
+)
+from peecctl.core.experiments.panel import PanelResult, analyze_panel, collect_panel
+from peecctl.core.experiments.reproduce import (
+    EXPLOIT_PROFILE,
+    EXPLOIT_ROLES,
+    EXPLOIT_SEEDS,
+    SHADOW,
+    SWEEPS,
+    Plan,
+)
+from peecctl.core.experiments.runs import StoredRun, stored_runs
+from peecctl.core.experiments.sensitivity import (
+    SweepResult,
+    UncertaintyResult,
+    analyze_sweep,
+    collect_sweep,
+    held_out_records,
+    parameter,
+    uncertainty_analysis,
+)
+from peecctl.core.foundation.config import PEECConfig
+from peecctl.core.foundation.errors import UsageError
+
+#: Metrics of a run's row in :func:`table1_values` (SPEC 7's columns).
+TABLE1_METRICS = ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "D_comm", "T_len")
+
+Announce = Callable[[str], None] | None
+
+
+def finished_runs(store, plan: Plan) -> dict[str, str]:
+    """job name -> the id of its FINISHED run in the plan's experiment."""
+    if plan.experiment not in set(store.experiments()["name"]):
+        return {}
+    runs = store.runs(experiment=plan.experiment, status="FINISHED")
+    wanted = {p.job.name for p in plan.jobs}
+    return {name: run_id for name, run_id in zip(runs["name"], runs["id"], strict=True) if name in wanted}
+
+
+def _runs(store, run_ids: Sequence[str]) -> list[StoredRun]:
+    return stored_runs(store, list(run_ids), "latest") if run_ids else []
+
+
+def table1_values(store, plan: Plan, finished: Mapping[str, str], *, device: str = "cpu", prepare=None,
+                  announce: Announce = None) -> pd.DataFrame:
+    """One row per FINISHED Table 1 run: configuration, seed, run, and its held-out metrics."""
+    rows = []
+    for planned in plan.jobs_of("table1"):
+        run_id = finished.get(planned.job.name)
+        if run_id is None:
+            continue
+        (info,) = _runs(store, [run_id])
+        _, records, _ = held_out_records(store, info, device=device, prepare=prepare, announce=announce)
+        metrics = compute_metrics(records, info.config.game.width)
+        rows.append({"configuration": planned.configuration, "seed": planned.seed, "run": run_id,
+                     **{m: metrics[m].value for m in TABLE1_METRICS}})
+    return pd.DataFrame(rows, columns=["configuration", "seed", "run", *TABLE1_METRICS])
+
+
+def best_baseline(values: pd.DataFrame) -> str | None:
+    """The Table 1 configuration other than SHADOW with the highest IQM P_win over its seeds (ties:
+    the earlier row), or None when no baseline has a finished run."""
+    baselines = values[values["configuration"] != SHADOW]
+    if not len(baselines):
+        return None
+    order = list(dict.fromkeys(baselines["configuration"]))
+    scores = {c: iqm(baselines.loc[baselines["configuration"] == c, "P_win"].to_numpy(dtype=float)) for c in order}
+    return max(order, key=lambda c: (scores[c], -order.index(c)))
+
+
+def _jobs_of(plan: Plan, configurations: Sequence[str], finished: Mapping[str, str]) -> list[str]:
+    return [finished[p.job.name] for p in plan.jobs_of("table1")
+            if p.configuration in configurations and p.job.name in finished]
+
+
+def run_panel(store, plan: Plan, finished: Mapping[str, str], *, device: str = "cpu", prepare=None,
+              announce: Announce = None) -> PanelResult | None:
+    """The panel of every FINISHED run of the plan: each learned player against the reference players
+    of the other role, and its own co-trained pair (no learned-vs-learned cross-play)."""
+    ids = [finished[p.job.name] for p in plan.jobs if p.job.name in finished]
+    if not ids:
+        return None
+    infos = _runs(store, ids)
+    config = infos[0].config.evaluation
+
+    def own_or_reference(pursuer, evader) -> bool:
+        return not (pursuer.learned and evader.learned) or pursuer.key == evader.key
+
+    played = collect_panel(store, infos, episodes=plan.eval_episodes, eval_seed=config.seed, device=device,
+                           prepare=prepare, announce=announce, only=own_or_reference)
+    return analyze_panel(played)
+
+
+@dataclass
+class Sensitivity:
+    """The sweeps of SHADOW and the best baseline."""
+
+    models: tuple[str, ...]
+    sweeps: dict[str, SweepResult]
+
+
+def run_sensitivity(store, plan: Plan, finished: Mapping[str, str], best: str | None, *, device: str = "cpu",
+                    prepare=None, announce: Announce = None) -> Sensitivity | None:
+    """Every sweep of :data:`SWEEPS` on the FINISHED runs of SHADOW and ``best``, every seed."""
+    models = tuple(m for m in (SHADOW, best) if m is not None)
+    ids = _jobs_of(plan, models, finished)
+    if not ids:
+        return None
+    sweeps = {}
+    for name in SWEEPS:
+        param = parameter(name)
+        sweep = collect_sweep(store, ids, param, param.default_values, episodes=plan.eval_episodes, device=device,
+                              prepare=prepare, announce=announce)
+        sweeps[name] = analyze_sweep(sweep)
+    return Sensitivity(models, sweeps)
+
+
+def run_uncertainty(store, plan: Plan, finished: Mapping[str, str], best: str | None, *, device: str = "cpu",
+                    prepare=None, announce: Announce = None) -> tuple[dict[str, UncertaintyResult], list[str]]:
+    """(run id -> the sigma analysis of its held-out records, notes) for SHADOW's and ``best``'s runs
+    with a pursuer opponent model (one without predicts no sigma: a note says so)."""
+    results, notes = {}, []
+    for info in _runs(store, _jobs_of(plan, tuple(m for m in (SHADOW, best) if m is not None), finished)):
+        if not info.config.agents.pursuer.opponent_model.enabled:
+            notes.append(f"{info.label} ({info.run_id}) has no pursuer opponent model: no sigma to analyse")
+            continue
+        eval_set, records, _ = held_out_records(store, info, episodes=plan.eval_episodes, device=device,
+                                                prepare=prepare, announce=announce)
+        try:
+            result = uncertainty_analysis(records)
+        except UsageError as exc:
+            notes.append(f"{info.label} ({info.run_id}): {exc}")
+            continue
+        result.info, result.eval_set = info, eval_set
+        results[info.run_id] = result
+    return results, notes
+
+
+def plan_best_responses(store, plan: Plan, finished: Mapping[str, str], base: PEECConfig, *,
+                        device: str = "cpu") -> dict[str, tuple[StoredRun, list[BestResponse]]]:
+    """SHADOW run id -> (its stored run, the best responses to its players): both roles, fresh,
+    seeds :data:`EXPLOIT_SEEDS`, ``base`` (the exploit budget's recipe) as their recipe."""
+    out = {}
+    for info in _runs(store, _jobs_of(plan, (SHADOW,), finished)):
+        responses = plan_exploit(store, info, roles=EXPLOIT_ROLES, method=SHADOW, inits=("fresh",),
+                                 seeds=EXPLOIT_SEEDS, base=base, profile=EXPLOIT_PROFILE, episodes=None, device=device)
+        out[info.run_id] = (info, responses)
+    return out
+
+
+def run_exploit(store, targets: Mapping[str, tuple[StoredRun, list[BestResponse]]],
+                summaries: Mapping[str, Sequence[Mapping]], *, episodes: int, device: str = "cpu", prepare=None,
+                announce: Announce = None) -> dict[str, ExploitResult]:
+    """run id -> what the FINISHED best responses gain against its frozen players (their sweep done:
+    ``summaries`` holds each target's ``run_sweep`` summaries)."""
+    results = {}
+    for run_id, (target, responses) in targets.items():
+        by_job = {s["job"]: s for s in summaries.get(run_id, [])}
+        found: dict[str, list] = {}
+        for response in responses:
+            summary = by_job.get(response.job.name)
+            if summary is not None and summary["status"] == "FINISHED":
+                (run,) = _runs(store, [summary["run"]])
+                found.setdefault(response.frozen, []).append((response.init, run))
+        if not found:
+            continue
+        played = collect_exploit(store, target, found, episodes=episodes, eval_seed=target.config.evaluation.seed,
+                                 device=device, prepare=prepare, announce=announce)
+        results[run_id] = analyze_exploit(played)
+    return results
+
+
+__all__ = ["Sensitivity", "TABLE1_METRICS", "best_baseline", "exploit_experiment", "finished_runs",
+           "plan_best_responses", "run_exploit", "run_panel", "run_sensitivity", "run_uncertainty", "table1_values"]

@@ -1,0 +1,152 @@
+"""`peecctl reproduce` running a plan at a tiny budget: a killed plan resumes without redoing its
+finished jobs, and the analyses (panel, exploit, uncertainty, sensitivity) run on its runs."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from peecctl.cli import app
+from peecctl.commands.reproduce import budget_config
+from peecctl.core.experiments.reproduce import plan_reproduction
+from peecctl.core.experiments.reproduce_steps import (
+    best_baseline,
+    finished_runs,
+    run_sensitivity,
+    run_uncertainty,
+    table1_values,
+)
+from peecctl.core.store import Store
+from tests.conftest import TINY_SET
+
+TINY = [*TINY_SET, "--set", "training.episodes=16", "--set", "training.validate_every=4"]
+EVAL = 6
+
+
+def cli(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def _kill_once_a_second_job_saved(db, experiment: str, folder, stopped: threading.Event) -> None:
+    """SIGKILL the worker processes once one job is FINISHED and another has written its resume state."""
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        if db.exists() and any(folder.glob("*/resume.pt")):
+            try:
+                runs = Store(str(db)).runs(experiment=experiment, status="FINISHED")
+            except Exception:  # the driver is writing the schema or a result: look again
+                runs = pd.DataFrame()
+            if len(runs):
+                break
+        time.sleep(0.02)
+    for child in multiprocessing.active_children():
+        os.kill(child.pid, signal.SIGKILL)
+    stopped.set()
+
+
+def test_a_plan_killed_mid_job_resumes_without_redoing_finished_jobs(tmp_path):
+    db = tmp_path / "runs.db"
+    args = ["--db", db, "reproduce", "--seeds", "0", "--only", "ablate-lstm", "--workers", 1, "--eval-episodes", EVAL,
+            *TINY]
+    folder = tmp_path / "artifacts" / "sweeps" / "reproduce-quick"
+    killed = threading.Event()
+    killer = threading.Thread(target=_kill_once_a_second_job_saved, args=(db, "reproduce-quick", folder, killed))
+    killer.start()
+    first = cli(*args)
+    killer.join()
+    assert killed.is_set() and first.exit_code != 0
+    store = Store(str(db))
+    before = store.runs(experiment="reproduce-quick")
+    finished = before.loc[before["status"] == "FINISHED", "name"].tolist()
+    assert len(finished) >= 1 and set(before["status"]) <= {"FINISHED", "FAILED"}  # none left RUNNING
+    again = cli(*args)
+    assert again.exit_code == 2 and "--resume" in again.output  # nothing redone silently
+    resumed = cli(*args, "--resume", "--json")
+    assert resumed.exit_code == 0, resumed.output
+    jobs = {s["job"]: s for s in json.loads(resumed.stdout)["jobs"]}
+    assert set(jobs) == {"lstm-neither-seed0", "lstm-pursuer-only-seed0", "lstm-evader-only-seed0", "shadow-seed0"}
+    assert all(s["status"] == "FINISHED" for s in jobs.values())
+    for name in finished:
+        assert jobs[name]["skipped"] and jobs[name]["run"] == before.loc[before["name"] == name, "id"].iloc[0]
+    resumed_from = [s["resumed_from"] for s in jobs.values() if not s["skipped"] and s["resumed_from"]]
+    assert resumed_from and min(resumed_from) >= 4  # the killed job went on from its last validation
+    after = store.runs(experiment="reproduce-quick")
+    assert (after["status"] == "FINISHED").sum() == 4
+
+
+@pytest.fixture(scope="module")
+def exploited(tmp_path_factory):
+    """A store where `reproduce --only exploit,uncertainty` ran on seed 0: SHADOW's run, its best responses."""
+    folder = tmp_path_factory.mktemp("reproduce")
+    db = folder / "runs.db"
+    result = cli("--db", db, "reproduce", "--seeds", "0", "--only", "exploit", "--workers", 1, "--eval-episodes", EVAL,
+                 *TINY, "--json")
+    assert result.exit_code == 0, result.output
+    return db, json.loads(result.stdout)
+
+
+def test_exploit_freezes_each_seeds_shadow_and_measures_both_roles(exploited):
+    db, out = exploited
+    (job,) = out["jobs"]
+    assert job["job"] == "shadow-seed0" and job["status"] == "FINISHED"
+    (result,) = out["exploit"].values()
+    assert result["target"]["run"] == job["run"]
+    roles = {r["frozen"]: r for r in result["roles"]}
+    assert set(roles) == {"pursuer", "evader"}
+    for role in roles.values():
+        best = [row for row in role["rows"] if row["kind"] == "best response"]
+        assert len(best) == 1 and best[0]["seeds"] == 3  # fresh, seeds 0-2
+        assert 0.0 <= role["bound"]["P_win"] <= 1.0
+    assert out["best_responses_unfinished"] == []
+    store = Store(str(db))
+    assert (store.runs(experiment=f"exploit-{job['run']}")["status"] == "FINISHED").sum() == 6
+    # the held-out Table 1 row of the SHADOW run
+    (row,) = out["table1"]
+    assert row["configuration"] == "shadow" and row["run"] == job["run"] and 0.0 <= row["P_win"] <= 1.0
+    # asked again, nothing is trained or played again
+    again = cli("--db", db, "reproduce", "--seeds", "0", "--only", "exploit", "--workers", 1, "--eval-episodes", EVAL,
+                *TINY, "--resume", "--json")
+    assert again.exit_code == 0, again.output
+    assert json.loads(again.stdout)["jobs"][0]["skipped"] is True
+    assert json.loads(again.stdout)["exploit"] == out["exploit"]
+
+
+def test_uncertainty_and_sensitivity_run_on_shadows_runs(exploited):
+    db, out = exploited
+    store = Store(str(db))
+    plan = plan_reproduction("quick", [0], ("exploit",), budget_config("quick", TINY[1::2]), eval_episodes=EVAL)
+    finished = finished_runs(store, plan)
+    assert finished == {"shadow-seed0": out["jobs"][0]["run"]}
+    results, notes = run_uncertainty(store, plan, finished, None)
+    assert notes == [] and list(results) == [finished["shadow-seed0"]]
+    assert results[finished["shadow-seed0"]].counts["episodes"] == EVAL
+    sensitivity = run_sensitivity(store, plan, finished, None)
+    assert sensitivity.models == ("shadow",) and set(sensitivity.sweeps) == {"shooting-radius", "speed-ratio"}
+    sweep = sensitivity.sweeps["shooting-radius"]
+    assert sorted(sweep.sweep.eval_sets["value"].unique()) == [25.0, 50.0, 75.0, 100.0]
+    assert set(sweep.sweep.eval_sets["episodes"]) == {EVAL}
+    values = table1_values(store, plan, finished)
+    assert values["P_win"].iloc[0] == out["table1"][0]["P_win"]
+
+
+def test_the_best_baseline_is_the_highest_iqm_p_win_but_never_shadow():
+    values = pd.DataFrame({
+        "configuration": ["shadow"] * 3 + ["periodic-k40"] * 3 + ["pdqn"] * 3,
+        "seed": [0, 1, 2] * 3,
+        "P_win": [0.9, 0.9, 0.9, 0.5, 0.6, 0.1, 0.55, 0.56, 0.9],
+    })
+    # IQM of 3 values cuts none (int(0.75) = 0): periodic 0.4, pdqn 0.67
+    assert best_baseline(values) == "pdqn"
+    assert best_baseline(values[values["configuration"] == "shadow"]) is None
+    tied = pd.DataFrame({"configuration": ["a", "b"], "seed": [0, 0], "P_win": [0.5, 0.5]})
+    assert best_baseline(tied) == "a"
+    assert np.isclose(values.loc[values["configuration"] == "pdqn", "P_win"].mean(), 0.67)
