@@ -18,12 +18,12 @@ from typer.testing import CliRunner
 from peecctl.cli import app
 from peecctl.commands.reproduce import budget_config
 from peecctl.core.experiments.reproduce import plan_reproduction
+from peecctl.core.experiments.reproduce_results import Configuration, collect_configurations
 from peecctl.core.experiments.reproduce_steps import (
     best_baseline,
     finished_runs,
     run_sensitivity,
     run_uncertainty,
-    table1_values,
 )
 from peecctl.core.store import Store
 from tests.conftest import TINY_SET
@@ -37,15 +37,17 @@ def cli(*args):
 
 
 def _kill_once_a_second_job_saved(db, experiment: str, folder, stopped: threading.Event) -> None:
-    """SIGKILL the worker processes once one job is FINISHED and another has written its resume state."""
+    """SIGKILL the worker processes once one job is FINISHED and another (unfinished) job has written
+    its resume state (a job's state folder is named after the job)."""
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:
-        if db.exists() and any(folder.glob("*/resume.pt")):
+        saved = {path.parent.name for path in folder.glob("*/resume.pt")} if folder.exists() else set()
+        if db.exists() and saved:
             try:
                 runs = Store(str(db)).runs(experiment=experiment, status="FINISHED")
             except Exception:  # the driver is writing the schema or a result: look again
-                runs = pd.DataFrame()
-            if len(runs):
+                runs = pd.DataFrame({"name": []})
+            if len(runs) and saved - set(runs["name"]):
                 break
         time.sleep(0.02)
     for child in multiprocessing.active_children():
@@ -106,12 +108,13 @@ def test_exploit_freezes_each_seeds_shadow_and_measures_both_roles(exploited):
         best = [row for row in role["rows"] if row["kind"] == "best response"]
         assert len(best) == 1 and best[0]["seeds"] == 3  # fresh, seeds 0-2
         assert 0.0 <= role["bound"]["P_win"] <= 1.0
-    assert out["best_responses_unfinished"] == []
+    assert out["unfinished"] == []
     store = Store(str(db))
     assert (store.runs(experiment=f"exploit-{job['run']}")["status"] == "FINISHED").sum() == 6
     # the held-out Table 1 row of the SHADOW run
-    (row,) = out["table1"]
-    assert row["configuration"] == "shadow" and row["run"] == job["run"] and 0.0 <= row["P_win"] <= 1.0
+    (row,) = out["parts"]["table1"]
+    assert row["configuration"] == "shadow" and row["runs"] == {"0": job["run"]}
+    assert 0.0 <= row["iqm"]["P_win"] <= 1.0 and out["claims"] == []  # one row: no claim to test
     # asked again, nothing is trained or played again
     again = cli("--db", db, "reproduce", "--seeds", "0", "--only", "exploit", "--workers", 1, "--eval-episodes", EVAL,
                 *TINY, "--resume", "--json")
@@ -134,19 +137,44 @@ def test_uncertainty_and_sensitivity_run_on_shadows_runs(exploited):
     sweep = sensitivity.sweeps["shooting-radius"]
     assert sorted(sweep.sweep.eval_sets["value"].unique()) == [25.0, 50.0, 75.0, 100.0]
     assert set(sweep.sweep.eval_sets["episodes"]) == {EVAL}
-    values = table1_values(store, plan, finished)
-    assert values["P_win"].iloc[0] == out["table1"][0]["P_win"]
+    rows = collect_configurations(store, plan, "table1", finished)
+    assert rows["shadow"].per_seed("P_win").tolist() == out["parts"]["table1"][0]["per_seed"]["P_win"]
 
 
 def test_the_best_baseline_is_the_highest_iqm_p_win_but_never_shadow():
-    values = pd.DataFrame({
-        "configuration": ["shadow"] * 3 + ["periodic-k40"] * 3 + ["pdqn"] * 3,
-        "seed": [0, 1, 2] * 3,
-        "P_win": [0.9, 0.9, 0.9, 0.5, 0.6, 0.1, 0.55, 0.56, 0.9],
-    })
+    def rows(values: dict[str, list[float]]) -> dict[str, Configuration]:
+        out = {}
+        for name, wins in values.items():
+            c = Configuration(name)
+            for seed, w in enumerate(wins):
+                c.runs[seed] = f"{name}{seed}"
+                c.means[seed] = {"P_win": w}
+            out[name] = c
+        return out
+
     # IQM of 3 values cuts none (int(0.75) = 0): periodic 0.4, pdqn 0.67
-    assert best_baseline(values) == "pdqn"
-    assert best_baseline(values[values["configuration"] == "shadow"]) is None
-    tied = pd.DataFrame({"configuration": ["a", "b"], "seed": [0, 0], "P_win": [0.5, 0.5]})
-    assert best_baseline(tied) == "a"
-    assert np.isclose(values.loc[values["configuration"] == "pdqn", "P_win"].mean(), 0.67)
+    table = rows({"shadow": [0.9, 0.9, 0.9], "periodic-k40": [0.5, 0.6, 0.1], "pdqn": [0.55, 0.56, 0.9]})
+    assert best_baseline(table) == "pdqn"
+    assert best_baseline({"shadow": table["shadow"]}) is None
+    assert best_baseline(rows({"a": [0.5], "b": [0.5]})) == "a"  # a tie: the earlier row
+    assert np.isclose(table["pdqn"].aggregate("P_win")[0], np.mean([0.55, 0.56, 0.9]))
+
+
+def test_the_report_of_the_experiment_is_made_from_the_store_without_training(exploited, tmp_path):
+    db, out = exploited
+    store = Store(str(db))
+    before = len(store.runs())
+    report = cli("--db", db, "report", "--experiment", "reproduce-quick", "--out", tmp_path / "results.md", "--json")
+    assert report.exit_code == 0, report.output
+    assert len(store.runs()) == before  # nothing trained
+    data = json.loads(report.stdout)
+    assert data["exploit"] == out["exploit"] and data["parts"] == out["parts"]
+    text = (tmp_path / "results.md").read_text()
+    assert "# The SHADOW paper reproduced: quick budget, seeds 0" in text and "## Exploitability" in text
+    assert "## Table 1" in text and "(0.620)" in text  # SHADOW's row beside the paper's P_win
+    marl = json.loads((tmp_path / "results_marl_eval.json").read_text())
+    run = marl["PEEC"]["table1"]["shadow"]["run_0"]
+    assert run["step_1"]["step_count"] == 16 and len(run["absolute_metrics"]["P_win"]) == EVAL
+    assert (tmp_path / "results_files" / "table1_intervals.png").exists()
+    bad = cli("--db", db, "report", "--experiment", "reproduce-huge", "--out", tmp_path / "x.md")
+    assert bad.exit_code == 2 and "not a reproduction" in bad.output

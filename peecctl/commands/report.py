@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from peecctl.commands._common import DbOption, JsonFlag, open_store, print_json, render
+from peecctl.core.foundation.errors import UsageError
 
 
 def report(
@@ -54,6 +55,11 @@ def report(
     refs = parse_run_list(runs) if runs is not None else None
     check_output(out)
     store = open_store(ctx, db)
+    if experiment is not None and experiment.startswith("reproduce-"):
+        if reference is not None or eval_set is not None:
+            raise UsageError("a reproduction's report has its own tests and sets: drop --reference and --eval-set")
+        _reproduction_report(store, experiment, out, as_json)
+        return
     run_ids = select_runs(store, experiment=experiment, runs=refs)
     result = build_report(store, run_ids, reference=reference, eval_set=eval_set)
     # Trajectories replay the reference's stored episodes with its policies: only a trained run has them.
@@ -71,3 +77,23 @@ def report(
         render(rows, as_json=False, title=f"{result.title} (reference {result.reference.label})")
     figures = len(files) - 1
     typer.echo(f"wrote {files[0]}" + (f" and {figures} figure(s) in {files[1].parent}" if figures else ""), err=True)
+
+
+def _reproduction_report(store, experiment: str, out: Path, as_json: bool) -> None:
+    """The results report of a ``peecctl reproduce`` experiment, from what the store holds (nothing
+    is trained; a missing held-out evaluation or panel cell is played from the run's checkpoint)."""
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.commands.reproduce import budget_config, print_results
+    from peecctl.core.experiments.reproduction import analyse, plan_of_experiment
+    from peecctl.core.report.reproduce_page import results_json, write_results_report
+    from peecctl.core.store.engine import display_url
+
+    plan = plan_of_experiment(store, experiment, budget_config)
+    announce = None if as_json else (lambda text: typer.echo(text, err=True))
+    results = analyse(store, plan, announce=announce)
+    files = write_results_report(results, out, source=display_url(store.url))
+    if as_json:
+        print_json(results_json(results, files))
+    else:
+        print_results(results)
+    typer.echo(f"wrote {files[0]}, {len(files) - 2} figure(s) and {files[-1]}", err=True)

@@ -10,6 +10,7 @@ skips the finished ones), then every analysis part, each reusing what the store 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -22,6 +23,7 @@ from peecctl.commands._common import (
     print_json,
     render,
     resolve_device,
+    set_threads,
 )
 from peecctl.core.foundation.errors import UsageError
 
@@ -43,6 +45,7 @@ def reproduce(
     experiment: Annotated[str | None, typer.Option("--experiment", help="The experiment of the training jobs (default: reproduce-BUDGET).")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the plan (its jobs, analyses and estimated time) and change nothing.")] = False,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto (every worker).")] = "cpu",
+    out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.md", help="Write the results report (figures in <stem>_files/, marl-eval's JSON in <stem>_marl_eval.json).")] = None,
     db: Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")] = None,
     as_json: JsonFlag = False,
 ) -> None:
@@ -71,7 +74,7 @@ def reproduce(
         raise UsageError("--seeds is empty: give at least one seed, e.g. --seeds 0,1,2")
     seed_list = list(range(MIN_SEEDS[budget])) if seed_list is None else seed_list
     check_executor(executor, workers=workers, address=address)
-    check_held_out(eval_episodes, None, episodes_option="--eval-episodes")
+    check_held_out(eval_episodes, None, out, episodes_option="--eval-episodes")
     device = resolve_device(device)
     plan = plan_reproduction(budget, seed_list, parts, budget_config(budget, set_), eval_episodes=eval_episodes,
                              device=device, experiment=experiment)
@@ -80,7 +83,7 @@ def reproduce(
         _print_plan(plan, store, as_json)
         return
     _run(ctx, plan, executor=executor, workers=workers, address=address, resume=resume, device=device, db=db,
-         as_json=as_json, exploit_base=budget_config(EXPLOIT_PROFILE, set_)({"name": SHADOW}))
+         as_json=as_json, exploit_base=budget_config(EXPLOIT_PROFILE, set_)({"name": SHADOW}), out=out)
 
 
 def budget_config(budget: str, overrides: list[str] | None = None):
@@ -171,7 +174,7 @@ def _print_plan(plan, store, as_json: bool) -> None:
                + (f"; {len(unknown)} job(s) of unknown cost not counted" if unknown else ""))
 
 
-def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, exploit_base) -> None:
+def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, exploit_base, out) -> None:
     # lazy: the command's library loads when it runs, not when the CLI starts
     from peecctl.core.experiments.executors import (
         SweepInterrupted,
@@ -179,125 +182,59 @@ def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, 
         plan_sweep,
         run_sweep,
     )
+    from peecctl.core.experiments.reproduction import analyse
+    from peecctl.core.report.reproduce_page import results_json, write_results_report
+    from peecctl.core.store.engine import display_url
 
     store = open_store(ctx, db, create=True)
     jobs = plan.sweep()
     plan_sweep(store, plan.experiment, jobs, resume)  # refuse a clash before any worker starts
+    announce = None if as_json else (lambda text: typer.echo(text, err=True))
     with make_executor(executor, workers=workers, address=address) as pool:
         if pool.notice and not any(job.peec_config().training.torch_threads for job in jobs):
             typer.echo(pool.notice, err=True)
+
+        def train_responses(experiment: str, responses) -> list[dict]:
+            return run_sweep(store, experiment, responses, pool, resume=True, progress=not as_json)
+
         try:
             summaries = run_sweep(store, plan.experiment, jobs, pool, resume=resume, progress=True)
-            failed = [s for s in summaries if s["status"] != "FINISHED"]
-            out = {"experiment": plan.experiment, "jobs": summaries}
             if not as_json:
                 rows = [{**s, "status": s["status"] + (" (kept)" if s.get("skipped") else "")} for s in summaries]
                 render(rows, as_json=False, title=f"experiment {plan.experiment}",
                        columns=["job", "run", "status", "resumed_from", "seconds", "P_win", "P_shot", "C_ratio",
                                 "error"])
-            out.update(_analyses(store, plan, pool, device=device, resume=resume, as_json=as_json,
-                                 exploit_base=exploit_base))
+            results = analyse(store, plan, exploit_base=exploit_base, train_responses=train_responses, device=device,
+                              prepare=set_threads, announce=announce)
         except SweepInterrupted as stop:
             typer.echo(f"{stop}: the unfinished runs are KILLED; `peecctl reproduce` with the same options and "
                        "--resume continues", err=True)
             raise typer.Exit(130) from None
+    files = write_results_report(results, out, source=display_url(store.url)) if out is not None else []
     if as_json:
-        print_json(out)
-    unfinished = failed + out.get("best_responses_unfinished", [])
+        print_json({"experiment": plan.experiment, "jobs": summaries, **results_json(results, files)})
+    else:
+        print_results(results)
+        if files:
+            typer.echo(f"wrote {files[0]}, {len(files) - 2} figure(s) and {files[-1]}", err=True)
+    unfinished = [s for s in summaries if s["status"] != "FINISHED"] + results.unfinished
     if unfinished:
         typer.echo(f"{len(unfinished)} job(s) did not finish (see `peecctl runs show RUN`); the analyses used the "
                    "finished ones; `--resume` reruns the others", err=True)
         raise typer.Exit(1)
 
 
-def _analyses(store, plan, pool, *, device, resume, as_json, exploit_base) -> dict:
-    """Every analysis part of the plan on its finished runs; returns their JSON parts."""
+def print_results(results) -> None:
+    """The claims' verdicts and Table 1's IQMs as tables on stdout (the report has everything)."""
     # lazy: the command's library loads when it runs, not when the CLI starts
-    from peecctl.commands._common import set_threads
-    from peecctl.core.experiments.executors import run_sweep
-    from peecctl.core.experiments.exploit import exploit_experiment
-    from peecctl.core.experiments.reproduce_steps import (
-        best_baseline,
-        finished_runs,
-        plan_best_responses,
-        run_exploit,
-        run_panel,
-        run_sensitivity,
-        run_uncertainty,
-        table1_values,
-    )
-    from peecctl.core.report.exploit_page import exploit_json
-    from peecctl.core.report.panel_page import panel_json
-    from peecctl.core.report.sensitivity_page import sweep_json, uncertainty_json
+    from peecctl.core.report.reproduce_page import aggregate_cell
 
-    announce = None if as_json else (lambda text: typer.echo(text, err=True))
-    common = {"device": device, "prepare": set_threads, "announce": announce}
-    finished = finished_runs(store, plan)
-    parts = {step.part for step in plan.analyses}
-    out: dict = {}
-    best = None
-    if plan.jobs_of("table1"):
-        values = table1_values(store, plan, finished, **common)
-        out["table1"] = values.to_dict("records")
-        if parts & {"sensitivity", "uncertainty"}:
-            best = best_baseline(values)
-            out["best_baseline"] = best
-        if not as_json and len(values):
-            _print_table1(values, best)
-    if "panel" in parts:
-        result = run_panel(store, plan, finished, **common)
-        if result is not None:
-            out["panel"] = panel_json(result)
-            if not as_json:
-                for verdict in result.verdicts:
-                    typer.echo(verdict.sentence())
-    if "sensitivity" in parts:
-        result = run_sensitivity(store, plan, finished, best, **common)
-        if result is not None:
-            out["sensitivity"] = {"models": list(result.models),
-                                  **{name: sweep_json(sweep) for name, sweep in result.sweeps.items()}}
-            if not as_json:
-                for name, sweep in result.sweeps.items():
-                    rows = [{"sweep": name, "metric": r["metric"], "model": r["model"], "slope": r["slope"],
-                             "FDR p": r["p_fdr"]} for r in sweep.regressions.to_dict("records")]
-                    render(rows, as_json=False, title=f"sensitivity: {name}")
-    if "uncertainty" in parts:
-        results, notes = run_uncertainty(store, plan, finished, best, **common)
-        out["uncertainty"] = {"runs": [uncertainty_json(r) for r in results.values()], "notes": notes}
-        if not as_json:
-            rows = [{"run": run_id, "model": r.info.label, "kind": t["model"], "slope": t["slope"], "FDR p": t["p_fdr"]}
-                    for run_id, r in results.items() for t in r.trend.to_dict("records")]
-            render(rows, as_json=False, title="uncertainty: sigma against the step before a query / a control step")
-            for note in notes:
-                typer.echo(f"note: {note}", err=True)
-    if "exploit" in parts:
-        targets = plan_best_responses(store, plan, finished, exploit_base, device=device)
-        summaries, unfinished = {}, []
-        for run_id, (_, responses) in targets.items():
-            done = run_sweep(store, exploit_experiment(run_id), [r.job for r in responses], pool, resume=True,
-                             progress=not as_json)
-            summaries[run_id] = done
-            unfinished += [s for s in done if s["status"] != "FINISHED"]
-        results = run_exploit(store, targets, summaries, episodes=plan.eval_episodes, **common)
-        out["exploit"] = {run_id: exploit_json(r) for run_id, r in results.items()}
-        out["best_responses_unfinished"] = unfinished
-        if not as_json:
-            for run_id, result in results.items():
-                for part in result.roles:
-                    bound = part.bound
-                    typer.echo(f"exploit {run_id}: the frozen {part.frozen}'s bound is {bound['response']}, P_win "
-                               f"{bound['P_win']:.3f}, gain {bound['gain']:+.3f} over its own opponent")
-    return out
-
-
-def _print_table1(values, best) -> None:
-    # lazy: the command's library loads when it runs, not when the CLI starts
-    from peecctl.core.analysis.stats import iqm
-
-    rows = []
-    for configuration, group in values.groupby("configuration", sort=False):
-        rows.append({"configuration": configuration + (" (best baseline)" if configuration == best else ""),
-                     "seeds": len(group), **{m: iqm(group[m].dropna().to_numpy(dtype=float))
-                                             if group[m].notna().any() else None
-                                             for m in ("P_win", "P_shot", "P_timeout", "C_ratio")}})
-    render(rows, as_json=False, title="Table 1: IQM over seeds of each run's held-out mean")
+    if "table1" in results.parts:
+        rows = [{"model": name, "seeds": len(c.seeds), **{m: aggregate_cell(c, m) for m in ("P_win", "P_shot")}}
+                for name, c in results.parts["table1"].items() if c.seeds]
+        render(rows, as_json=False, title="Table 1: IQM over seeds [95% stratified bootstrap]")
+    rows = [{"claim": c.text, "verdict": c.verdict, "reason": c.reason} for c in results.claims]
+    if rows:
+        render(rows, as_json=False, title="claims (SPEC 7) and their verdicts (SPEC 8)")
+    for note in [*results.plan.notes, *results.notes]:
+        typer.echo(f"note: {note}", err=True)

@@ -4,8 +4,8 @@ Each step reads the plan's FINISHED runs and reuses what the store holds: a held
 set, a panel cell or a best response already there is not played or trained again, so a plan
 stopped in an analysis continues where it stopped. The steps:
 
-- :func:`table1_values`: each Table 1 run's held-out metrics (SPEC 6), one row per run;
-  :func:`best_baseline`: the baseline with the highest IQM P_win over seeds;
+- :func:`best_baseline`: the baseline with the highest IQM P_win over seeds (of
+  :func:`peecctl.core.experiments.reproduce_results.collect_configurations`);
 - :func:`run_panel`: every run's players against the reference players (its own pair too);
 - :func:`run_sensitivity`: the r_sh and rho sweeps of SHADOW and the best baseline;
 - :func:`run_uncertainty`: the sigma analysis of the same runs' held-out records;
@@ -17,10 +17,6 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
-import pandas as pd
-
-from peecctl.core.analysis.metrics import compute_metrics
-from peecctl.core.analysis.stats import iqm
 from peecctl.core.experiments.exploit import (
     BestResponse,
     ExploitResult,
@@ -38,6 +34,7 @@ from peecctl.core.experiments.reproduce import (
     SWEEPS,
     Plan,
 )
+from peecctl.core.experiments.reproduce_results import Configuration, best_of
 from peecctl.core.experiments.runs import StoredRun, stored_runs
 from peecctl.core.experiments.sensitivity import (
     SweepResult,
@@ -50,9 +47,6 @@ from peecctl.core.experiments.sensitivity import (
 )
 from peecctl.core.foundation.config import PEECConfig
 from peecctl.core.foundation.errors import UsageError
-
-#: Metrics of a run's row in :func:`table1_values` (SPEC 7's columns).
-TABLE1_METRICS = ("P_win", "P_shot", "P_timeout", "C_ratio", "C_gap", "D_comm", "T_len")
 
 Announce = Callable[[str], None] | None
 
@@ -70,31 +64,10 @@ def _runs(store, run_ids: Sequence[str]) -> list[StoredRun]:
     return stored_runs(store, list(run_ids), "latest") if run_ids else []
 
 
-def table1_values(store, plan: Plan, finished: Mapping[str, str], *, device: str = "cpu", prepare=None,
-                  announce: Announce = None) -> pd.DataFrame:
-    """One row per FINISHED Table 1 run: configuration, seed, run, and its held-out metrics."""
-    rows = []
-    for planned in plan.jobs_of("table1"):
-        run_id = finished.get(planned.job.name)
-        if run_id is None:
-            continue
-        (info,) = _runs(store, [run_id])
-        _, records, _ = held_out_records(store, info, device=device, prepare=prepare, announce=announce)
-        metrics = compute_metrics(records, info.config.game.width)
-        rows.append({"configuration": planned.configuration, "seed": planned.seed, "run": run_id,
-                     **{m: metrics[m].value for m in TABLE1_METRICS}})
-    return pd.DataFrame(rows, columns=["configuration", "seed", "run", *TABLE1_METRICS])
-
-
-def best_baseline(values: pd.DataFrame) -> str | None:
+def best_baseline(table1: Mapping[str, Configuration]) -> str | None:
     """The Table 1 configuration other than SHADOW with the highest IQM P_win over its seeds (ties:
     the earlier row), or None when no baseline has a finished run."""
-    baselines = values[values["configuration"] != SHADOW]
-    if not len(baselines):
-        return None
-    order = list(dict.fromkeys(baselines["configuration"]))
-    scores = {c: iqm(baselines.loc[baselines["configuration"] == c, "P_win"].to_numpy(dtype=float)) for c in order}
-    return max(order, key=lambda c: (scores[c], -order.index(c)))
+    return best_of({n: c for n, c in table1.items() if n != SHADOW}, "")
 
 
 def _jobs_of(plan: Plan, configurations: Sequence[str], finished: Mapping[str, str]) -> list[str]:
@@ -199,5 +172,5 @@ def run_exploit(store, targets: Mapping[str, tuple[StoredRun, list[BestResponse]
     return results
 
 
-__all__ = ["Sensitivity", "TABLE1_METRICS", "best_baseline", "exploit_experiment", "finished_runs",
-           "plan_best_responses", "run_exploit", "run_panel", "run_sensitivity", "run_uncertainty", "table1_values"]
+__all__ = ["Sensitivity", "best_baseline", "exploit_experiment", "finished_runs", "plan_best_responses", "run_exploit",
+           "run_panel", "run_sensitivity", "run_uncertainty"]

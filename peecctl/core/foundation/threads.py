@@ -32,7 +32,8 @@ A = TypeVar("A")
 B = TypeVar("B")
 
 #: The commands that keep cores busy (training or evaluating), whose processes are counted.
-BUSY_COMMANDS = frozenset({"train", "eval", "ablate", "crossplay", "sensitivity", "simulate"})
+BUSY_COMMANDS = frozenset({"train", "eval", "ablate", "crossplay", "sensitivity", "simulate", "panel", "exploit",
+                           "reproduce"})
 #: Root options of ``peecctl`` that take a value (skipped when finding the command).
 _ROOT_VALUE_OPTIONS = frozenset({"--db", "--artifacts"})
 PIN = "--set training.torch_threads=N"

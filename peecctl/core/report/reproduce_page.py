@@ -1,0 +1,248 @@
+"""The results report of a reproduction (``peecctl reproduce --out``, ``peecctl report --experiment
+reproduce-BUDGET``): every claim's verdict, Table 1 beside the paper's numbers, the ablations, the
+sensitivity and uncertainty analyses, the panel, exploitability, the figures, and marl-eval's JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from peecctl.core.analysis.metrics import format_value
+from peecctl.core.analysis.stats import format_p
+from peecctl.core.experiments.reproduce_results import (
+    PAPER_TABLE1,
+    TABLE1_METRICS,
+    Claim,
+    Configuration,
+    marl_eval_json,
+    performance_profile,
+)
+from peecctl.core.experiments.reproduction import Results
+from peecctl.core.report.cells import table_row
+from peecctl.core.report.exploit_page import exploit_json
+from peecctl.core.report.output import line_colors, save_figure, write_page
+from peecctl.core.report.panel_page import panel_json
+from peecctl.core.report.sensitivity_page import sweep_json, uncertainty_json
+
+INTERVALS_FIGURE = "table1_intervals.png"
+PROFILE_FIGURE = "table1_profile.png"
+MARL_EVAL_SUFFIX = "_marl_eval.json"
+PART_TITLES = {"table1": "Table 1", "ablate-opponent-model": "Opponent-model ablation",
+               "ablate-lstm": "LSTM ablation", "sensitivity": "Sensitivity", "uncertainty": "Uncertainty"}
+
+
+def _header(cells: Sequence[str]) -> list[str]:
+    return [table_row(cells), table_row(["---"] * len(cells))]
+
+
+def _p(value) -> str:
+    return format_p(value) if value is not None and math.isfinite(value) else "—"
+
+
+def _number(value, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "—"
+    return format_value(float(value), digits)
+
+
+def aggregate_cell(configuration: Configuration, metric: str) -> str:
+    """``"0.412 [0.350, 0.470]"``: the IQM over seeds and its 95 % stratified-bootstrap interval."""
+    value, interval = configuration.aggregate(metric)
+    if interval is None:
+        return "—"
+    return f"{_number(value)} [{_number(interval.low)}, {_number(interval.high)}]"
+
+
+def table1_rows(rows: Mapping[str, Configuration], paper: Mapping[str, Mapping] | None = None) -> list[list[str]]:
+    out = []
+    for name, configuration in rows.items():
+        if not configuration.seeds:
+            continue
+        cells = [name, str(len(configuration.seeds))]
+        for metric in TABLE1_METRICS:
+            cell = aggregate_cell(configuration, metric)
+            if paper is not None:
+                cell += f" ({_number(paper.get(name, {}).get(metric))})" if name in paper else ""
+            cells.append(cell)
+        out.append(cells)
+    return out
+
+
+def claim_rows(claims: Sequence[Claim]) -> list[list[str]]:
+    return [[PART_TITLES.get(c.part, c.part), c.text, c.paper, c.project,
+             f"{c.evidence.probability_of_improvement:.2f}", _p(c.evidence.seed_p_fdr), _p(c.evidence.pooled_p_fdr),
+             f"**{c.verdict}**", c.reason] for c in claims]
+
+
+def plot_intervals(rows: Mapping[str, Configuration], path: str | os.PathLike, metric: str = "P_win") -> Path:
+    """rliable's interval plot: each configuration's IQM of ``metric`` over seeds with its 95 % interval."""
+    names = [n for n, c in rows.items() if c.seeds]
+    fig = Figure(figsize=(5.2, 0.35 * len(names) + 1.2), layout="constrained")
+    ax = fig.subplots()
+    colors = line_colors(names)
+    for i, name in enumerate(names):
+        value, interval = rows[name].aggregate(metric)
+        ax.plot([interval.low, interval.high], [i, i], color=colors[name], linewidth=6, alpha=0.6,
+                solid_capstyle="butt")
+        ax.plot([value], [i], marker="|", color="black", markersize=12)
+    ax.set_yticks(range(len(names)), names, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel(f"IQM of {metric} over seeds (95 % stratified bootstrap)")
+    return save_figure(fig, path)
+
+
+def plot_profile(rows: Mapping[str, Configuration], path: str | os.PathLike, metric: str = "P_win") -> Path:
+    """rliable's performance profile of run scores: the fraction of each configuration's seeds with
+    ``metric`` above each threshold."""
+    names = [n for n, c in rows.items() if c.seeds]
+    taus = np.linspace(0.0, 1.0, 101)
+    profiles = performance_profile({n: rows[n].per_seed(metric) for n in names}, taus)
+    fig = Figure(figsize=(5.2, 3.4), layout="constrained")
+    ax = fig.subplots()
+    colors = line_colors(names)
+    for name in names:
+        ax.plot(taus, profiles[name], color=colors[name], label=name, linewidth=1.4,
+                linestyle="-" if name == "shadow" else "--")
+    ax.set_xlabel(f"{metric} threshold tau")
+    ax.set_ylabel(f"fraction of seeds with {metric} > tau")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=6, frameon=False, ncol=2)
+    return save_figure(fig, path)
+
+
+def results_markdown(results: Results, links: Mapping[str, str], *, source: str) -> str:
+    plan = results.plan
+    lines = [f"# The SHADOW paper reproduced: {plan.budget} budget, seeds {', '.join(str(s) for s in plan.seeds)}",
+             "", f"Store: `{source}`, experiment `{plan.experiment}`; {plan.eval_episodes} held-out episodes per "
+             "evaluation. The seed is the unit of replication (SPEC 8): a value per seed is the mean over its "
+             "held-out episodes; aggregates are the IQM over seeds with a 95 % stratified-bootstrap interval.", ""]
+    lines += ["## Claims", "", "Each part's claims are one BH-FDR family, tested on the seeds' values and on the "
+              "pooled episodes (SPEC 8). PoI: the probability of improvement over seeds in the claim's direction.", ""]
+    if results.claims:
+        lines += _header(["part", "claim", "paper", "project", "PoI", "FDR p (seeds)", "FDR p (pooled)",
+                            "verdict", "reason"])
+        lines += [table_row(row) for row in claim_rows(results.claims)]
+    else:
+        lines.append("No claim could be tested: no part of the plan has finished runs.")
+    lines.append("")
+    table1 = results.parts.get("table1")
+    if table1:
+        lines += ["## Table 1", "", "Each pursuer with its co-trained SHADOW evader; the paper's number in "
+                  "parentheses (SPEC 7; — where it prints none).", ""]
+        lines += _header(["model", "seeds", *TABLE1_METRICS])
+        lines += [table_row(row) for row in table1_rows(table1, PAPER_TABLE1)]
+        lines.append("")
+        for name in (INTERVALS_FIGURE, PROFILE_FIGURE):
+            if name in links:
+                lines += [f"![{name}]({links[name]})", ""]
+    for part in ("ablate-opponent-model", "ablate-lstm"):
+        rows = results.parts.get(part)
+        if rows:
+            lines += [f"## {PART_TITLES[part]}", "", "P_win is the pursuer's (what the evader concedes).", ""]
+            lines += _header(["configuration", "seeds", *TABLE1_METRICS])
+            lines += [table_row(row) for row in table1_rows(rows)]
+            lines.append("")
+    if results.sensitivity is not None:
+        lines += ["## Sensitivity", "", f"SHADOW and the best baseline of Table 1 ({results.best_baseline or 'none'}); "
+                  "OLS of each per-episode metric on the pinned parameter, every seed's episodes pooled per run.", ""]
+        lines += _header(["sweep", "model", "metric", "slope", "R²", "FDR p"])
+        for name, sweep in results.sensitivity.sweeps.items():
+            for r in sweep.regressions.to_dict("records"):
+                lines.append(table_row([name, r["model"], r["metric"], _number(r["slope"], 4), _number(r["r2"]),
+                                        _p(r["p_fdr"])]))
+        lines.append("")
+    if results.uncertainty:
+        lines += ["## Uncertainty", "", "OLS of the pursuer's sigma on the step position in the windows before "
+                  "queries and before quiet control steps.", ""]
+        lines += _header(["run", "model", "windows", "slope", "FDR p"])
+        for run_id, result in results.uncertainty.items():
+            for r in result.trend.to_dict("records"):
+                lines.append(table_row([run_id, result.info.label if result.info else "", r["model"],
+                                        _number(r["slope"], 4), _p(r["p_fdr"])]))
+        lines.append("")
+    if results.panel is not None:
+        lines += ["## The panel", "", "Each learned player against the reference players of SPEC 4b (pooled over "
+                  "the other role's reference players).", ""]
+        lines += [f"- {v.sentence()}" for v in results.panel.verdicts]
+        lines.append("")
+    if results.exploit:
+        lines += ["## Exploitability", "", "Best responses (quick budget, fresh, 3 seeds) to each seed's SHADOW "
+                  "players (SPEC 4c): the strongest legal response's P_win and its gain over the run's own opponent "
+                  "(a lower bound on the exploitability).", ""]
+        lines += _header(["run", "frozen", "bound", "P_win", "gain"])
+        for run_id, result in results.exploit.items():
+            for role in result.roles:
+                bound = role.bound
+                lines.append(table_row([run_id, role.frozen, str(bound["response"]), _number(bound["P_win"]),
+                                        f"{bound['gain']:+.3f}"]))
+        lines.append("")
+    notes = [*plan.notes, *results.notes]
+    if results.unfinished:
+        notes.append(f"{len(results.unfinished)} best response(s) did not finish; `--resume` reruns them")
+    if notes:
+        lines += ["## Notes", "", *[f"- {n}" for n in notes], ""]
+    return "\n".join(lines)
+
+
+def results_json(results: Results, files: Sequence[Path] = ()) -> dict:
+    """Every number of the report as JSON-ready data."""
+    def configurations(rows: Mapping[str, Configuration]) -> list[dict]:
+        out = []
+        for name, c in rows.items():
+            if not c.seeds:
+                continue
+            entry = {"configuration": name, "seeds": c.seeds, "runs": {str(s): r for s, r in c.runs.items()},
+                     "per_seed": {m: c.per_seed(m).tolist() for m in TABLE1_METRICS}, "iqm": {}, "ci95": {}}
+            for metric in TABLE1_METRICS:
+                value, interval = c.aggregate(metric) if c.seeds else (float("nan"), None)
+                entry["iqm"][metric] = value
+                entry["ci95"][metric] = None if interval is None else [interval.low, interval.high]
+            out.append(entry)
+        return out
+
+    return {
+        "budget": results.plan.budget, "seeds": list(results.plan.seeds), "experiment": results.plan.experiment,
+        "claims": [{"part": c.part, "claim": c.text, "paper": c.paper, "project": c.project, "verdict": c.verdict,
+                    "reason": c.reason, "probability_of_improvement": c.evidence.probability_of_improvement,
+                    "seed_p": c.evidence.seed_p, "seed_p_fdr": c.evidence.seed_p_fdr,
+                    "pooled_p": c.evidence.pooled_p, "pooled_p_fdr": c.evidence.pooled_p_fdr}
+                   for c in results.claims],
+        "parts": {part: configurations(rows) for part, rows in results.parts.items()},
+        "paper_table1": PAPER_TABLE1, "best_baseline": results.best_baseline,
+        "panel": panel_json(results.panel) if results.panel is not None else None,
+        "sensitivity": None if results.sensitivity is None else {
+            "models": list(results.sensitivity.models),
+            **{name: sweep_json(sweep) for name, sweep in results.sensitivity.sweeps.items()}},
+        "uncertainty": [uncertainty_json(r) for r in results.uncertainty.values()],
+        "exploit": {run_id: exploit_json(r) for run_id, r in results.exploit.items()},
+        "unfinished": results.unfinished, "notes": [*results.plan.notes, *results.notes],
+        "files": [str(f) for f in files],
+    }
+
+
+def marl_eval_path(out: str | os.PathLike) -> Path:
+    out = Path(out)
+    return out.with_name(f"{out.stem}{MARL_EVAL_SUFFIX}")
+
+
+def write_results_report(results: Results, out: str | os.PathLike, *, source: str) -> list[Path]:
+    """The markdown, its figures and ``<stem>_marl_eval.json`` beside it; returns [markdown, *others]."""
+    table1 = {n: c for n, c in results.parts.get("table1", {}).items() if c.seeds}
+
+    def draw(folder: Path) -> dict[str, Path]:
+        if not table1:
+            return {}
+        return {INTERVALS_FIGURE: plot_intervals(table1, folder / INTERVALS_FIGURE),
+                PROFILE_FIGURE: plot_profile(table1, folder / PROFILE_FIGURE)}
+
+    files = write_page(out, draw, lambda links: results_markdown(results, links, source=source))
+    path = marl_eval_path(out)
+    path.write_text(json.dumps(marl_eval_json(results.parts), indent=1), encoding="utf-8")
+    return [*files, path]
