@@ -113,3 +113,28 @@ def test_the_results_page_shows_claims_table1_and_writes_marl_eval(tmp_path):
     files = write_results_report(results, tmp_path / "results.md", source="test.db")
     assert [f.name for f in files] == ["results.md", "table1_intervals.png", "table1_profile.png",
                                        "results_marl_eval.json"]
+
+
+# rliable 1.2.0's `get_interval_estimates(..., metrics.aggregate_iqm, reps=50000)` on these values,
+# computed in a separate environment where it imports (pandas 2.3.3, arch 7.2.0, numpy 2.4.6,
+# scipy 1.17.1; 2026-12-21): it does not import beside this project's pandas 3 (docs/reproduce.md).
+RLIABLE = [
+    ([0.412, 0.446, 0.376, 0.502, 0.318], 0.41133333333333333, (0.33733333, 0.48333333)),
+    ([0.33, 0.41, 0.29, 0.36, 0.44], 0.36666666666666664, (0.30333333, 0.43)),
+    ([[0.41, 0.2], [0.45, 0.3], [0.38, 0.25], [0.5, 0.1], [0.32, 0.22]], 0.31333333333333335, (0.27333333, 0.355)),
+]
+
+
+@pytest.mark.parametrize("values, point, interval", RLIABLE)
+def test_the_iqm_and_its_interval_equal_rliables(values, point, interval):
+    array = np.array(values)
+    assert iqm(array) == pytest.approx(point, abs=1e-12)
+    low, high = stratified_bootstrap_ci(array, n_boot=20000, seed=0)
+    assert low == pytest.approx(interval[0], abs=0.005) and high == pytest.approx(interval[1], abs=0.005)
+
+
+def test_the_iqm_bootstrap_at_once_equals_one_resample_at_a_time():
+    for values in (np.array([0.4, 0.45, 0.38, 0.5, 0.32]), np.random.default_rng(1).random((7, 3))):
+        fast = stratified_bootstrap_ci(values, n_boot=500, seed=4)
+        slow = stratified_bootstrap_ci(values, statistic=lambda x: iqm(x), n_boot=500, seed=4)
+        assert fast == pytest.approx(slow, abs=1e-12)

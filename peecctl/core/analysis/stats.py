@@ -177,7 +177,10 @@ def stratified_bootstrap_ci(
         scores: shape (runs,) or (runs, tasks): one score per training run (seed), per task
             (an evaluation condition, a metric set, ...). Runs are resampled with replacement
             independently within each task column, so every task keeps its weight.
-        statistic: maps a (runs, tasks) array to a number; default :func:`iqm`.
+        statistic: maps a (runs, tasks) array to a number; default :func:`iqm`, computed for
+            all resamples at once (numpy draws an (n_boot, runs, tasks) block of run indices as
+            the same stream as n_boot draws of (runs, tasks), so the interval is the same up to
+            float rounding).
     """
     _check_boot(n_boot, confidence)
     array = np.asarray(scores, dtype=float)
@@ -193,10 +196,24 @@ def stratified_bootstrap_ci(
     rng = _rng(seed)
     replicates = np.empty(n_boot)
     columns = np.arange(tasks)
+    if statistic is iqm:  # every resample at once, the same draws as one at a time (see below)
+        chunk = max(1, _CHUNK_ELEMENTS // (runs * tasks))
+        for start in range(0, n_boot, chunk):
+            stop = min(n_boot, start + chunk)
+            index = rng.integers(0, runs, size=(stop - start, runs, tasks))
+            replicates[start:stop] = _iqm_rows(array[index, columns].reshape(stop - start, -1))
+        return _percentile_interval(replicates, confidence)
     for i in range(n_boot):
         index = rng.integers(0, runs, size=(runs, tasks))  # run drawn for each (slot, task)
         replicates[i] = statistic(array[index, columns])
     return _percentile_interval(replicates, confidence)
+
+
+def _iqm_rows(rows: np.ndarray) -> np.ndarray:
+    """:func:`iqm` of each row (``trim_mean`` at 0.25: ``int(0.25 * n)`` cut from each end)."""
+    n = rows.shape[1]
+    cut = int(0.25 * n)
+    return np.sort(rows, axis=1)[:, cut:n - cut].mean(axis=1)
 
 
 # -- Mann-Whitney U and FDR ---------------------------------------------------------------
