@@ -17,7 +17,13 @@ from dataclasses import dataclass, field
 
 from peecctl.core.experiments.ablation import ABLATIONS
 from peecctl.core.experiments.evalsets import EvalSetId
-from peecctl.core.experiments.exploit import ExploitResult, exploit_experiment, response_runs
+from peecctl.core.experiments.exploit import (
+    ExploitResult,
+    analyze_exploit,
+    collect_exploit,
+    exploit_experiment,
+    response_runs,
+)
 from peecctl.core.experiments.panel import PanelResult
 from peecctl.core.experiments.reproduce import (
     BUDGETS,
@@ -47,6 +53,7 @@ from peecctl.core.experiments.reproduce_steps import (
     run_sensitivity,
     run_uncertainty,
 )
+from peecctl.core.experiments.runs import stored_runs
 from peecctl.core.experiments.sensitivity import UncertaintyResult
 from peecctl.core.foundation.errors import UsageError
 
@@ -118,10 +125,6 @@ def analyse(store, plan: Plan, *, exploit_base=None, train_responses: TrainRespo
 
 def _stored_exploit(store, plan: Plan, finished: Mapping[str, str], **common) -> dict[str, ExploitResult]:
     """What the FINISHED best responses to each SHADOW run gain (none trained here)."""
-    # lazy: one module imports the other's players only here
-    from peecctl.core.experiments.exploit import analyze_exploit, collect_exploit
-    from peecctl.core.experiments.runs import stored_runs
-
     out = {}
     ids = [finished[p.job.name] for p in plan.jobs_of("table1") if ("table1", SHADOW) in p.uses and
            p.job.name in finished]
