@@ -138,3 +138,38 @@ def test_the_iqm_bootstrap_at_once_equals_one_resample_at_a_time():
         fast = stratified_bootstrap_ci(values, n_boot=500, seed=4)
         slow = stratified_bootstrap_ci(values, statistic=lambda x: iqm(x), n_boot=500, seed=4)
         assert fast == pytest.approx(slow, abs=1e-12)
+
+
+def test_trend_claims_from_hand_made_sweeps_and_sigma_windows():
+    from types import SimpleNamespace
+
+    from peecctl.core.experiments.reproduce_results import sensitivity_claim, uncertainty_claim
+    from peecctl.core.experiments.sensitivity import CONTROL, QUERY
+
+    rng = np.random.default_rng(0)
+    episodes, rows, runs = {}, [], []
+    for seed in range(3):
+        values = np.repeat([25.0, 50.0, 75.0, 100.0], 100)
+        won = rng.random(len(values)) < 0.9 - 0.006 * values  # falls with r_sh on every seed
+        frame = pd.DataFrame({"value": values, "outcome": np.where(won, "capture", "timeout"), "length": 100,
+                              "queries": 0})
+        episodes[f"shadow seed{seed}"] = frame
+        rows.append({"model": f"shadow seed{seed}", "run_id": f"r{seed}"})
+        runs.append(SimpleNamespace(run_id=f"r{seed}", config=SimpleNamespace(game=SimpleNamespace(width=500.0))))
+    sweep = SimpleNamespace(sweep=SimpleNamespace(episodes=episodes, eval_sets=pd.DataFrame(rows), runs=runs))
+    claim = sensitivity_claim(sweep, {0: "r0", 1: "r1", 2: "r2"})
+    assert claim.evidence.seed_signs == (-1, -1, -1) and claim.evidence.pooled_effect < 0
+    assert judge([claim])[0].verdict == REPRODUCED
+    assert sensitivity_claim(sweep, {0: "other"}) is None  # no SHADOW run in the sweep
+
+    def windows(slope: float) -> SimpleNamespace:
+        position = np.tile(np.arange(-20, 0), 30).astype(float)
+        sigma = 50 + slope * position + rng.normal(0, 1, len(position))
+        frame = pd.DataFrame({"kind": QUERY, "position": position, "sigma": sigma})
+        control = frame.assign(kind=CONTROL, sigma=50.0)
+        return SimpleNamespace(windows=pd.concat([frame, control], ignore_index=True))
+
+    rising = uncertainty_claim([windows(0.5), windows(0.4), windows(0.6)])
+    assert rising.evidence.seed_signs == (1, 1, 1) and judge([rising])[0].verdict == REPRODUCED
+    falling = uncertainty_claim([windows(-0.5), windows(-0.4), windows(-0.6)])
+    assert judge([falling])[0].verdict == REFUTED

@@ -190,49 +190,42 @@ def ablation_claims(kind: str, component: str, rows: Mapping[str, Configuration]
     return [c for c in claims if c is not None]
 
 
+def _trend_claim(part: str, text: str, paper: str, unit: str, series: Sequence[tuple[np.ndarray, np.ndarray]],
+                 expected: int) -> Claim | None:
+    """A trend claim from one (x, y) series per seed: each series' OLS slope, and the pooled OLS."""
+    fits = [(x, y, ols(x, y).slope) for x, y in series if len(x) >= 3]
+    fits = [f for f in fits if np.isfinite(f[2])]
+    if not fits:
+        return None
+    slopes = [f[2] for f in fits]
+    evidence = trend(text, slopes, np.concatenate([f[0] for f in fits]), np.concatenate([f[1] for f in fits]),
+                     expected)
+    return Claim(part, text, paper, f"median slope {np.median(slopes):+.4f} {unit} over {len(slopes)} seeds; "
+                 f"pooled {evidence.pooled_effect:+.4f}", evidence)
+
+
 def sensitivity_claim(sweep: SweepResult, shadow_runs: Mapping[int, str]) -> Claim | None:
     """SHADOW's P_win falls as r_sh grows: each seed's OLS of the win indicator on r_sh, and the pooled OLS."""
-    by_run = {run: seed for seed, run in shadow_runs.items()}
-    slopes, xs, ys = [], [], []
+    runs = set(shadow_runs.values())
+    series = []
     for label, frame in sweep.sweep.episodes.items():
-        runs = sweep.sweep.eval_sets.loc[sweep.sweep.eval_sets["model"] == label, "run_id"].unique()
-        if len(runs) != 1 or runs[0] not in by_run:
+        ids = sweep.sweep.eval_sets.loc[sweep.sweep.eval_sets["model"] == label, "run_id"].unique()
+        if len(ids) != 1 or ids[0] not in runs:
             continue
-        width = next(r.config.game.width for r in sweep.sweep.runs if r.run_id == runs[0])
-        wins = episode_values(frame, width)["P_win"].to_numpy(dtype=float)
-        x = frame["value"].to_numpy(dtype=float)
-        slopes.append(ols(x, wins).slope)
-        xs.append(x)
-        ys.append(wins)
-    if not slopes:
-        return None
-    text = "SHADOW's P_win falls as r_sh grows"
-    evidence = trend(text, slopes, np.concatenate(xs), np.concatenate(ys), LOWER)
-    return Claim("sensitivity", text, "falls (SPEC 7)", f"median slope {np.median(slopes):+.4f} per m over "
-                 f"{len(slopes)} seeds; pooled {evidence.pooled_effect:+.4f}", evidence)
+        width = next(r.config.game.width for r in sweep.sweep.runs if r.run_id == ids[0])
+        series.append((frame["value"].to_numpy(dtype=float), episode_values(frame, width)["P_win"].to_numpy(dtype=float)))
+    return _trend_claim("sensitivity", "SHADOW's P_win falls as r_sh grows", "falls (SPEC 7)", "per m", series, LOWER)
 
 
 def uncertainty_claim(results: Sequence[UncertaintyResult]) -> Claim | None:
     """sigma rises in the steps before a query: each run's OLS of sigma on the window position before
     queries, and the pooled OLS over every run's windows."""
-    slopes, xs, ys = [], [], []
+    series = []
     for result in results:
         windows = result.windows[result.windows["kind"] == QUERY]
-        if len(windows) < 3:
-            continue
-        x, y = windows["position"].to_numpy(dtype=float), windows["sigma"].to_numpy(dtype=float)
-        fit = ols(x, y)
-        if not np.isfinite(fit.slope):
-            continue
-        slopes.append(fit.slope)
-        xs.append(x)
-        ys.append(y)
-    if not slopes:
-        return None
-    text = "the pursuer's sigma rises over the steps before a query"
-    evidence = trend(text, slopes, np.concatenate(xs), np.concatenate(ys), HIGHER)
-    return Claim("uncertainty", text, "rises (SPEC 7)", f"median slope {np.median(slopes):+.4f} m per step over "
-                 f"{len(slopes)} runs; pooled {evidence.pooled_effect:+.4f}", evidence)
+        series.append((windows["position"].to_numpy(dtype=float), windows["sigma"].to_numpy(dtype=float)))
+    return _trend_claim("uncertainty", "the pursuer's sigma rises over the steps before a query", "rises (SPEC 7)",
+                        "m per step", series, HIGHER)
 
 
 def judge(claims: Sequence[Claim]) -> list[Claim]:
