@@ -100,7 +100,7 @@ def test_analysis_parts_add_the_runs_they_need():
     assert configurations(p) == TABLE1_ROWS
     p = plan(parts=("ablate-opponent-model", "panel"))
     assert p.added == {} and len(p.analyses[0].jobs) == 4 * 2
-    assert p.analyses[0].held_out_episodes == 4 * 2 * (2 + 5 + 1) * 500
+    assert p.analyses[0].held_out_episodes == 4 * 2 * (2 + 5 + 2) * 500
 
 
 def test_parse_parts_keeps_protocol_order_and_refuses_bad_names():

@@ -72,9 +72,12 @@ def test_a_plan_killed_mid_job_resumes_without_redoing_finished_jobs(tmp_path):
     assert len(finished) >= 1 and set(before["status"]) <= {"FINISHED", "FAILED"}  # none left RUNNING
     again = cli(*args)
     assert again.exit_code == 2 and "--resume" in again.output  # nothing redone silently
-    resumed = cli(*args, "--resume", "--json")
+    # resumed with the panel asked too: the same jobs, then each run's panel
+    resumed = cli(*[a if a != "ablate-lstm" else "ablate-lstm,panel" for a in args], "--resume", "--json")
     assert resumed.exit_code == 0, resumed.output
-    jobs = {s["job"]: s for s in json.loads(resumed.stdout)["jobs"]}
+    data = json.loads(resumed.stdout)
+    jobs = {s["job"]: s for s in data["jobs"]}
+    assert [p["pursuers"][0]["run"] for p in data["panel"]] == [jobs[n]["run"] for n in jobs]
     assert set(jobs) == {"lstm-neither-seed0", "lstm-pursuer-only-seed0", "lstm-evader-only-seed0", "shadow-seed0"}
     assert all(s["status"] == "FINISHED" for s in jobs.values())
     for name in finished:

@@ -210,9 +210,9 @@ def plan_reproduction(budget: str, seeds: Sequence[int], parts: Sequence[str],
                                  "SHADOW and the best baseline of Table 1, every seed", tuple(table1), 0))
     if "panel" in asked:
         panel_jobs = [p.job.name for p in planned]
-        cells = len(REFERENCE_EVADERS) + len(REFERENCE_KS) + 1  # the pursuer's and the evader's (oracle too)
-        analyses.append(Analysis("panel", f"every trained run ({len(panel_jobs)}): its pursuer against "
-                                 f"{', '.join(REFERENCE_EVADERS)}; its evader against scripted k = "
+        cells = len(REFERENCE_EVADERS) + len(REFERENCE_KS) + 2  # its pursuer's, its evader's (oracle too), its pair
+        analyses.append(Analysis("panel", f"`peecctl panel RUN` of every trained run ({len(panel_jobs)}): its "
+                                 f"pursuer against {', '.join(REFERENCE_EVADERS)}; its evader against scripted k = "
                                  f"{', '.join(str(k) for k in REFERENCE_KS)} and the oracle", tuple(panel_jobs),
                                  len(panel_jobs) * cells * eval_episodes))
     if "exploit" in asked:

@@ -6,7 +6,7 @@ stopped in an analysis continues where it stopped. The steps:
 
 - :func:`best_baseline`: the baseline with the highest IQM P_win over seeds (of
   :func:`peecctl.core.experiments.reproduce_results.collect_configurations`);
-- :func:`run_panel`: every run's players against the reference players (its own pair too);
+- :func:`run_panel`: each run's panel (its players against the reference players and each other);
 - :func:`run_sensitivity`: the r_sh and rho sweeps of SHADOW and the best baseline;
 - :func:`run_uncertainty`: the sigma analysis of the same runs' held-out records;
 - :func:`plan_best_responses` / :func:`run_exploit`: best responses to each SHADOW run's players.
@@ -76,21 +76,15 @@ def _jobs_of(plan: Plan, configurations: Sequence[str], finished: Mapping[str, s
 
 
 def run_panel(store, plan: Plan, finished: Mapping[str, str], *, device: str = "cpu", prepare=None,
-              announce: Announce = None) -> PanelResult | None:
-    """The panel of every FINISHED run of the plan: each learned player against the reference players
-    of the other role, and its own co-trained pair (no learned-vs-learned cross-play)."""
-    ids = [finished[p.job.name] for p in plan.jobs if p.job.name in finished]
-    if not ids:
-        return None
-    infos = _runs(store, ids)
-    config = infos[0].config.evaluation
-
-    def own_or_reference(pursuer, evader) -> bool:
-        return not (pursuer.learned and evader.learned) or pursuer.key == evader.key
-
-    played = collect_panel(store, infos, episodes=plan.eval_episodes, eval_seed=config.seed, device=device,
-                           prepare=prepare, announce=announce, only=own_or_reference)
-    return analyze_panel(played)
+              announce: Announce = None) -> list[PanelResult]:
+    """``peecctl panel RUN`` of every FINISHED run of the plan, one run at a time: its players against
+    the reference players and each other (no cross-play between runs), cells stored and reused."""
+    results = []
+    for info in _runs(store, [finished[p.job.name] for p in plan.jobs if p.job.name in finished]):
+        played = collect_panel(store, [info], episodes=plan.eval_episodes, eval_seed=info.config.evaluation.seed,
+                               device=device, prepare=prepare, announce=announce)
+        results.append(analyze_panel(played))
+    return results
 
 
 @dataclass

@@ -68,7 +68,7 @@ class Results:
     parts: dict[str, dict[str, Configuration]] = field(default_factory=dict)  # training part -> rows
     claims: list[Claim] = field(default_factory=list)
     best_baseline: str | None = None
-    panel: PanelResult | None = None
+    panel: list[PanelResult] = field(default_factory=list)  # one per run
     sensitivity: Sensitivity | None = None
     uncertainty: dict[str, UncertaintyResult] = field(default_factory=dict)
     exploit: dict[str, ExploitResult] = field(default_factory=dict)

@@ -46,7 +46,9 @@ def _p(value) -> str:
     return format_p(value) if value is not None and math.isfinite(value) else "—"
 
 
-def _number(value, digits: int = 3) -> str:
+def _number(value, digits: int | None = None) -> str:
+    """SPEC's display (:func:`format_value`: four significant digits, at most three decimals), or
+    ``digits`` decimals; "—" when undefined."""
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "—"
     return format_value(float(value), digits)
@@ -167,10 +169,10 @@ def results_markdown(results: Results, links: Mapping[str, str], *, source: str)
                 lines.append(table_row([run_id, result.info.label if result.info else "", r["model"],
                                         _number(r["slope"], 4), _p(r["p_fdr"])]))
         lines.append("")
-    if results.panel is not None:
-        lines += ["## The panel", "", "Each learned player against the reference players of SPEC 4b (pooled over "
-                  "the other role's reference players).", ""]
-        lines += [f"- {v.sentence()}" for v in results.panel.verdicts]
+    if results.panel:
+        lines += ["## The panel", "", "Each run's learned players against the reference players of SPEC 4b "
+                  "(`peecctl panel RUN`, pooled over the other role's players).", ""]
+        lines += [f"- {v.sentence()}" for panel in results.panel for v in panel.verdicts]
         lines.append("")
     if results.exploit:
         lines += ["## Exploitability", "", "Best responses (quick budget, fresh, 3 seeds) to each seed's SHADOW "
@@ -216,7 +218,7 @@ def results_json(results: Results, files: Sequence[Path] = ()) -> dict:
                    for c in results.claims],
         "parts": {part: configurations(rows) for part, rows in results.parts.items()},
         "paper_table1": PAPER_TABLE1, "best_baseline": results.best_baseline,
-        "panel": panel_json(results.panel) if results.panel is not None else None,
+        "panel": [panel_json(panel) for panel in results.panel],
         "sensitivity": None if results.sensitivity is None else {
             "models": list(results.sensitivity.models),
             **{name: sweep_json(sweep) for name, sweep in results.sensitivity.sweeps.items()}},
