@@ -93,8 +93,9 @@ def exploited(tmp_path_factory):
     """A store where `reproduce --only exploit,uncertainty` ran on seed 0: SHADOW's run, its best responses."""
     folder = tmp_path_factory.mktemp("reproduce")
     db = folder / "runs.db"
+    (folder / "results").mkdir()
     result = cli("--db", db, "reproduce", "--seeds", "0", "--only", "exploit", "--workers", 1, "--eval-episodes", EVAL,
-                 *TINY, "--json")
+                 *TINY, "--export", folder / "results", "--json")
     assert result.exit_code == 0, result.output
     return db, json.loads(result.stdout)
 
@@ -181,3 +182,18 @@ def test_the_report_of_the_experiment_is_made_from_the_store_without_training(ex
     assert (tmp_path / "results_files" / "table1_intervals.png").exists()
     bad = cli("--db", db, "report", "--experiment", "reproduce-huge", "--out", tmp_path / "x.md")
     assert bad.exit_code == 2 and "not a reproduction" in bad.output
+
+
+def test_the_exported_bundles_carry_the_results_to_a_new_store(exploited, tmp_path):
+    db, out = exploited
+    names = sorted(b["file"].rsplit("/", 1)[-1] for b in out["bundles"])
+    run_id = out["jobs"][0]["run"]
+    assert names == [f"exploit-{run_id}.bundle.db", "reproduce-quick.bundle.db"]
+    assert all(b["checkpoints"] == 0 for b in out["bundles"])
+    fresh = tmp_path / "fresh.db"
+    for bundle in out["bundles"]:
+        assert cli("--db", fresh, "import", bundle["file"]).exit_code == 0
+    report = cli("--db", fresh, "report", "--experiment", "reproduce-quick", "--out", tmp_path / "r.md", "--json")
+    assert report.exit_code == 0, report.output
+    data = json.loads(report.stdout)
+    assert data["exploit"] == out["exploit"] and data["parts"]["table1"][0]["runs"] == {"0": run_id}

@@ -45,6 +45,7 @@ def reproduce(
     experiment: Annotated[str | None, typer.Option("--experiment", help="The experiment of the training jobs (default: reproduce-BUDGET).")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the plan (its jobs, analyses and estimated time) and change nothing.")] = False,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto (every worker).")] = "cpu",
+    export: Annotated[Path | None, typer.Option("--export", metavar="DIR", help="Write the finished runs as bundles without checkpoints into DIR (reproduce-BUDGET.bundle.db and each exploit-RUN.bundle.db), for `peecctl import` anywhere.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.md", help="Write the results report (figures in <stem>_files/, marl-eval's JSON in <stem>_marl_eval.json).")] = None,
     db: Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")] = None,
     as_json: JsonFlag = False,
@@ -75,6 +76,8 @@ def reproduce(
     seed_list = list(range(MIN_SEEDS[budget])) if seed_list is None else seed_list
     check_executor(executor, workers=workers, address=address)
     check_held_out(eval_episodes, None, out, episodes_option="--eval-episodes")
+    if export is not None and not export.is_dir():
+        raise UsageError(f"--export {export}: not a folder; create it first (e.g. mkdir -p {export})")
     device = resolve_device(device)
     plan = plan_reproduction(budget, seed_list, parts, budget_config(budget, set_), eval_episodes=eval_episodes,
                              device=device, experiment=experiment)
@@ -83,7 +86,8 @@ def reproduce(
         _print_plan(plan, store, as_json)
         return
     _run(ctx, plan, executor=executor, workers=workers, address=address, resume=resume, device=device, db=db,
-         as_json=as_json, exploit_base=budget_config(EXPLOIT_PROFILE, set_)({"name": SHADOW}), out=out)
+         as_json=as_json, exploit_base=budget_config(EXPLOIT_PROFILE, set_)({"name": SHADOW}), out=out,
+         export=export)
 
 
 def budget_config(budget: str, overrides: list[str] | None = None):
@@ -174,7 +178,7 @@ def _print_plan(plan, store, as_json: bool) -> None:
                + (f"; {len(unknown)} job(s) of unknown cost not counted" if unknown else ""))
 
 
-def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, exploit_base, out) -> None:
+def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, exploit_base, out, export) -> None:
     # lazy: the command's library loads when it runs, not when the CLI starts
     from peecctl.core.experiments.executors import (
         SweepInterrupted,
@@ -211,17 +215,37 @@ def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, 
                        "--resume continues", err=True)
             raise typer.Exit(130) from None
     files = write_results_report(results, out, source=display_url(store.url)) if out is not None else []
+    bundles = export_bundles(store, plan, results, export) if export is not None else []
     if as_json:
-        print_json({"experiment": plan.experiment, "jobs": summaries, **results_json(results, files)})
+        print_json({"experiment": plan.experiment, "jobs": summaries, **results_json(results, files),
+                    "bundles": bundles})
     else:
         print_results(results)
         if files:
             typer.echo(f"wrote {files[0]}, {len(files) - 2} figure(s) and {files[-1]}", err=True)
+        for bundle in bundles:
+            typer.echo(f"wrote {len(bundle['runs'])} run(s) to {bundle['file']}", err=True)
     unfinished = [s for s in summaries if s["status"] != "FINISHED"] + results.unfinished
     if unfinished:
         typer.echo(f"{len(unfinished)} job(s) did not finish (see `peecctl runs show RUN`); the analyses used the "
                    "finished ones; `--resume` reruns the others", err=True)
         raise typer.Exit(1)
+
+
+def export_bundles(store, plan, results, folder: Path) -> list[dict]:
+    """The plan's FINISHED runs as bundles without checkpoints: ``reproduce-BUDGET.bundle.db`` and,
+    per SHADOW run with best responses, ``exploit-RUN.bundle.db``; the same runs give the same bytes."""
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.exploit import exploit_experiment
+    from peecctl.core.store.bundle import export_bundle
+
+    experiments = [plan.experiment, *(exploit_experiment(run_id) for run_id in results.exploit)]
+    written = []
+    for name in experiments:
+        runs = store.runs(experiment=name, status="FINISHED")
+        if len(runs):
+            written.append(export_bundle(store, list(runs["id"]), folder / f"{name}.bundle.db"))
+    return written
 
 
 def print_results(results) -> None:
