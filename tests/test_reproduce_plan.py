@@ -45,7 +45,8 @@ def test_the_whole_protocol_trains_table1_and_both_ablations_once_each_per_seed(
     assert len(p.jobs) == 18 * 5 and len({j.job.name for j in p.jobs}) == 90
     assert p.experiment == experiment_name("quick") == "reproduce-quick"
     assert {j.seed for j in p.jobs} == {0, 1, 2, 3, 4}
-    assert [a.part for a in p.analyses] == ["sensitivity", "uncertainty", "panel", "exploit"]
+    assert [a.part for a in p.analyses] == ["pool", "sensitivity", "uncertainty", "panel", "exploit"]
+    assert p.analyses[0].held_out_episodes == 5 * 12 * (12 + 2) * 500  # per seed: 12 x 12 cross-play, 2 references
     assert p.notes == [] and p.added == {}
 
 
@@ -96,6 +97,8 @@ def test_analysis_parts_add_the_runs_they_need():
     p = plan(parts=("sensitivity",))
     assert configurations(p) == TABLE1_ROWS and p.added == {"table1": ("sensitivity",)}
     assert p.analyses[0].held_out_episodes == (4 + 5) * 500 * 2 * 2  # 9 values, SHADOW + best baseline, 2 seeds
+    p = plan(parts=("pool",))
+    assert configurations(p) == TABLE1_ROWS and p.added == {"table1": ("pool",)}
     p = plan(parts=("panel",))  # the panel of nothing else is Table 1's
     assert configurations(p) == TABLE1_ROWS
     p = plan(parts=("ablate-opponent-model", "panel"))

@@ -197,3 +197,32 @@ def test_the_exported_bundles_carry_the_results_to_a_new_store(exploited, tmp_pa
     assert report.exit_code == 0, report.output
     data = json.loads(report.stdout)
     assert data["exploit"] == out["exploit"] and data["parts"]["table1"][0]["runs"] == {"0": run_id}
+
+
+def test_table1_against_a_common_pool_per_seed(exploited, tmp_path):
+    import shutil
+
+    from peecctl.core.experiments.executors import make_executor, run_sweep
+    from peecctl.core.experiments.reproduce_steps import run_pool
+    from peecctl.core.experiments.runs import stored_runs
+    from peecctl.core.experiments.sensitivity import held_out_records
+
+    db, _ = exploited
+    shutil.copytree(db.parent, tmp_path / "store")
+    store = Store(str(tmp_path / "store" / "runs.db"))
+    plan = plan_reproduction("quick", [0], ("table1", "pool"), budget_config("quick", TINY[1::2]), eval_episodes=EVAL)
+    job = next(j for j in plan.sweep() if j.name == "no-comm-seed0")
+    with make_executor("local", workers=1) as pool:
+        (summary,) = run_sweep(store, plan.experiment, [job], pool, progress=False)
+    assert summary["status"] == "FINISHED"
+    finished = finished_runs(store, plan)
+    assert set(finished) == {"shadow-seed0", "no-comm-seed0"}
+    (seed,) = run_pool(store, plan, finished)
+    assert seed.seed == 0 and seed.evaders == ["shadow", "no-comm", "flee", "random-steering"]
+    for name in ("shadow", "no-comm"):
+        (info,) = stored_runs(store, [finished[f"{name}-seed0"]], "latest")
+        _, records, evaluated = held_out_records(store, info, episodes=EVAL)
+        assert not evaluated and seed.own[name] == pytest.approx((records["outcome"] == "capture").mean())
+        assert 0.0 <= seed.pool[name] <= 1.0
+    again = run_pool(store, plan, finished)  # every cell stored: the same numbers, nothing played
+    assert again[0].pool == seed.pool

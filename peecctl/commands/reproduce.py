@@ -27,7 +27,7 @@ from peecctl.commands._common import (
 )
 from peecctl.core.foundation.errors import UsageError
 
-PARTS_HELP = ("table1, ablate-opponent-model, ablate-lstm, sensitivity, uncertainty, panel, exploit "
+PARTS_HELP = ("table1, ablate-opponent-model, ablate-lstm, pool, sensitivity, uncertainty, panel, exploit "
               "(default: all; a part that needs Table 1's runs adds them)")
 
 

@@ -7,6 +7,8 @@ the parts asked (``--only``):
   with its SHADOW evader, one run per seed;
 - ``ablate-opponent-model`` / ``ablate-lstm``: SHADOW's four configurations (neither / pursuer
   only / evader only / both have the component), one run per seed;
+- ``pool``: Table 1 against a common pool of evaders, per seed: each of the seed's pursuers
+  against every learned evader of the seed's Table 1 (cross-play) and the reference evaders;
 - ``sensitivity``: the r_sh and rho sweeps of SHADOW and the best baseline of Table 1 (by IQM
   P_win over seeds), every seed; ``uncertainty``: the sigma analysis of the same runs' held-out
   records; ``panel``: every trained run against the reference players (SPEC 4b);
@@ -16,7 +18,7 @@ The training jobs are one sweep (:mod:`peecctl.core.experiments.executors`) in t
 ``reproduce-<budget>``: a job is named after its configuration and seed (``shadow-seed0``,
 ``periodic-k40-seed1``, ``opponent-model-neither-seed2``), and a configuration that two parts
 share is trained once (the ablations' "both" is Table 1's SHADOW). An analysis part needs
-trained runs: ``sensitivity``, ``uncertainty`` and ``exploit`` need Table 1's (the best
+trained runs: ``pool``, ``sensitivity``, ``uncertainty`` and ``exploit`` need Table 1's (the best
 baseline is chosen from it; exploit freezes its SHADOW runs), ``panel`` the training parts
 asked, or Table 1's when none is; :func:`plan_reproduction` adds what a part needs and says so
 (for exploit alone: only Table 1's SHADOW runs). A configuration is named after its Table 1 row
@@ -43,12 +45,12 @@ from peecctl.core.simulation.reference import REFERENCE_EVADERS, REFERENCE_KS
 #: Budget -> the shipped profile it trains with (None: the defaults).
 BUDGETS: dict[str, str | None] = {"quick": "quick", "default": None, "paper": "paper"}
 TRAINING_PARTS = ("table1", "ablate-opponent-model", "ablate-lstm")
-ANALYSIS_PARTS = ("sensitivity", "uncertainty", "panel", "exploit")
+ANALYSIS_PARTS = ("pool", "sensitivity", "uncertainty", "panel", "exploit")
 PARTS = (*TRAINING_PARTS, *ANALYSIS_PARTS)
 #: SPEC 8: at least 5 seeds at the quick budget and 3 at the others.
 MIN_SEEDS = {"quick": 5, "default": 3, "paper": 3}
 #: The analyses that read Table 1's runs.
-NEEDS_TABLE1 = ("sensitivity", "uncertainty", "exploit")
+NEEDS_TABLE1 = ("pool", "sensitivity", "uncertainty", "exploit")
 #: The sweeps of the sensitivity part (``peecctl sensitivity`` subcommands).
 SWEEPS = ("shooting-radius", "speed-ratio")
 #: Exploit's best responses: SPEC 4c's "several seeds", at the quick budget, freshly initialised.
@@ -198,6 +200,11 @@ def plan_reproduction(budget: str, seeds: Sequence[int], parts: Sequence[str],
     shadow = [p.job.name for p in planned if ("table1", SHADOW) in p.uses]
     analyses: list[Analysis] = []
     n_seeds = len(seeds)
+    if "pool" in asked:
+        k = len(table1) // max(1, n_seeds)
+        analyses.append(Analysis("pool", f"Table 1 against a common pool, per seed: each of its {k} pursuers against "
+                                 f"its {k} learned evaders (cross-play) and {', '.join(REFERENCE_EVADERS)}",
+                                 tuple(table1), n_seeds * k * (k + len(REFERENCE_EVADERS)) * eval_episodes))
     if "sensitivity" in asked:
         values = {name: parameter(name).default_values for name in SWEEPS}
         text = "; ".join(f"{parameter(n).symbol.split(' ')[0]} at {', '.join(f'{v:g}' for v in vs)}" for n, vs in values.items())

@@ -6,6 +6,8 @@ stopped in an analysis continues where it stopped. The steps:
 
 - :func:`best_baseline`: the baseline with the highest IQM P_win over seeds (of
   :func:`peecctl.core.experiments.reproduce_results.collect_configurations`);
+- :func:`run_pool`: Table 1 against a common pool of evaders, per seed (cross-play and the
+  reference evaders; Kendall's tau between the own-evader and the pool order);
 - :func:`run_panel`: each run's panel (its players against the reference players and each other);
 - :func:`run_sensitivity`: the r_sh and rho sweeps of SHADOW and the best baseline;
 - :func:`run_uncertainty`: the sigma analysis of the same runs' held-out records;
@@ -17,6 +19,8 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
+from peecctl.core.analysis.metrics import episode_values
+from peecctl.core.experiments.crossplay import collect_crossplay, paired_mean, rank_agreement
 from peecctl.core.experiments.exploit import (
     BestResponse,
     ExploitResult,
@@ -47,6 +51,7 @@ from peecctl.core.experiments.sensitivity import (
 )
 from peecctl.core.foundation.config import PEECConfig
 from peecctl.core.foundation.errors import UsageError
+from peecctl.core.simulation.reference import REFERENCE_EVADERS
 
 Announce = Callable[[str], None] | None
 
@@ -85,6 +90,56 @@ def run_panel(store, plan: Plan, finished: Mapping[str, str], *, device: str = "
                                device=device, prepare=prepare, announce=announce)
         results.append(analyze_panel(played))
     return results
+
+
+@dataclass
+class PoolSeed:
+    """One seed's Table 1 against its common pool: per configuration its P_win against its own evader
+    and its mean P_win over the pool (the seed's learned evaders, then the reference evaders)."""
+
+    seed: int
+    evaders: list[str]
+    own: dict[str, float]
+    pool: dict[str, float]
+
+    @property
+    def kendall_tau(self) -> float:
+        names = list(self.own)
+        return rank_agreement([self.own[n] for n in names], [self.pool[n] for n in names])
+
+
+def run_pool(store, plan: Plan, finished: Mapping[str, str], *, device: str = "cpu", prepare=None,
+             announce: Announce = None) -> list[PoolSeed]:
+    """Per seed with at least two FINISHED Table 1 runs: cross-play of its runs (stored sets reused) and
+    each pursuer against the reference evaders (the panel's cells), then own and pool P_win per pursuer."""
+    out = []
+    for seed in plan.seeds:
+        jobs = [p for p in plan.jobs_of("table1") if p.seed == seed and p.job.name in finished]
+        if len(jobs) < 2:
+            continue
+        infos = _runs(store, [finished[p.job.name] for p in jobs])
+        episodes, eval_seed = plan.eval_episodes, infos[0].config.evaluation.seed
+        played = collect_crossplay(store, infos, episodes=episodes, eval_seed=eval_seed, device=device,
+                                   prepare=prepare, announce=announce)
+        width = infos[0].config.game.width
+        wins = {(p.row, p.column): episode_values(p.records, width)["P_win"].to_numpy(dtype=float)
+                for p in played.pairs}
+        references = {}
+        for i, info in enumerate(infos):
+            panel = collect_panel(store, [info], episodes=episodes, eval_seed=eval_seed, device=device,
+                                  prepare=prepare, announce=announce,
+                                  only=lambda p, e: p.learned and not e.learned)
+            for cell in panel.cells:
+                references[(i, panel.evaders[cell.column].key)] = episode_values(cell.records, width)["P_win"] \
+                    .to_numpy(dtype=float)
+        names = [p.configuration for p in jobs]
+        own, pool = {}, {}
+        for i, name in enumerate(names):
+            own[name] = float(wins[(i, i)].mean())
+            columns = [wins[(i, j)] for j in range(len(infos))] + [references[(i, e)] for e in REFERENCE_EVADERS]
+            pool[name] = paired_mean(columns)[0]
+        out.append(PoolSeed(seed, [*names, *REFERENCE_EVADERS], own, pool))
+    return out
 
 
 @dataclass
@@ -166,5 +221,5 @@ def run_exploit(store, targets: Mapping[str, tuple[StoredRun, list[BestResponse]
     return results
 
 
-__all__ = ["Sensitivity", "best_baseline", "exploit_experiment", "finished_runs", "plan_best_responses", "run_exploit",
+__all__ = ["PoolSeed", "Sensitivity", "run_pool", "best_baseline", "exploit_experiment", "finished_runs", "plan_best_responses", "run_exploit",
            "run_panel", "run_sensitivity", "run_uncertainty"]

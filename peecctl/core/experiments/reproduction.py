@@ -44,12 +44,14 @@ from peecctl.core.experiments.reproduce_results import (
     uncertainty_claim,
 )
 from peecctl.core.experiments.reproduce_steps import (
+    PoolSeed,
     Sensitivity,
     best_baseline,
     finished_runs,
     plan_best_responses,
     run_exploit,
     run_panel,
+    run_pool,
     run_sensitivity,
     run_uncertainty,
 )
@@ -68,6 +70,7 @@ class Results:
     parts: dict[str, dict[str, Configuration]] = field(default_factory=dict)  # training part -> rows
     claims: list[Claim] = field(default_factory=list)
     best_baseline: str | None = None
+    pool: list[PoolSeed] = field(default_factory=list)  # one per seed
     panel: list[PanelResult] = field(default_factory=list)  # one per run
     sensitivity: Sensitivity | None = None
     uncertainty: dict[str, UncertaintyResult] = field(default_factory=dict)
@@ -96,6 +99,8 @@ def analyse(store, plan: Plan, *, exploit_base=None, train_responses: TrainRespo
             claims += ablation_claims(kind, ablation.component, results.parts[f"ablate-{kind}"])
     if asked & {"sensitivity", "uncertainty"}:
         results.best_baseline = best_baseline(table1)
+    if "pool" in asked:
+        results.pool = run_pool(store, plan, finished, **common)
     if "panel" in asked:
         results.panel = run_panel(store, plan, finished, **common)
     if "sensitivity" in asked:
@@ -161,7 +166,8 @@ def plan_of_experiment(store, experiment: str, base: Callable[[str], Callable[[d
     experiments = set(store.experiments()["name"])
     shadow = [run_id for name, run_id in zip(runs["name"], runs["id"], strict=True)
               if name in {j.job.name for j in full.jobs_of("table1") if j.configuration == SHADOW}]
-    analyses = [*(["sensitivity"] if "table1" in parts and "sensitivity" in kinds else []),
+    analyses = [*(["pool"] if "table1" in parts and "crossplay" in kinds else []),
+                *(["sensitivity"] if "table1" in parts and "sensitivity" in kinds else []),
                 *(["uncertainty"] if "table1" in parts else []),
                 *(["panel"] if "panel" in kinds else []),
                 *(["exploit"] if any(exploit_experiment(r) in experiments for r in shadow) else [])]
@@ -173,16 +179,16 @@ def plan_of_experiment(store, experiment: str, base: Callable[[str], Callable[[d
 
 
 def stored_kinds(store, run_ids: Sequence[str]) -> set[str]:
-    """What the runs' stored evaluation sets hold: ``panel`` (a cell against a reference player) and
-    ``sensitivity`` (the held-out episodes with r_sh or rho pinned)."""
+    """What the runs' stored evaluation sets hold: ``panel`` (its evader against a reference pursuer),
+    ``crossplay`` (its pursuer against another run's evader) and ``sensitivity`` (r_sh or rho pinned)."""
     kinds = set()
     for run_id in run_ids:
         for text in store.eval_sets(run_id)["eval_set"]:
             ident = EvalSetId.read(str(text))
             if ident is None:
                 continue
-            if ident.kind == "panel":
-                kinds.add("panel")
+            if ident.kind == "crossplay" or (ident.kind == "panel" and ident.pursuer is not None):
+                kinds.add(ident.kind)  # a panel's evader against a scripted pursuer: the pool stores none
             if any(o.split("=")[0] in ("game.shooting_radius", "game.speed_ratio") for o in ident.overrides):
                 kinds.add("sensitivity")
     return kinds

@@ -15,7 +15,8 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from peecctl.core.analysis.metrics import format_value
-from peecctl.core.analysis.stats import format_p
+from peecctl.core.analysis.stats import format_p, iqm
+from peecctl.core.experiments.crossplay import rank_agreement
 from peecctl.core.experiments.reproduce_results import (
     PAPER_TABLE1,
     TABLE1_METRICS,
@@ -119,6 +120,25 @@ def plot_profile(rows: Mapping[str, Configuration], path: str | os.PathLike, met
     return save_figure(fig, path)
 
 
+def pool_lines(results: Results) -> list[str]:
+    """Table 1 against the common pool: per configuration the IQM over seeds of its own-evader and its
+    pool P_win, each seed's Kendall tau between the two orders, and the tau of the IQMs."""
+    names = list(dict.fromkeys(n for seed in results.pool for n in seed.own))
+    own = {n: iqm([s.own[n] for s in results.pool if n in s.own]) for n in names}
+    pool = {n: iqm([s.pool[n] for s in results.pool if n in s.pool]) for n in names}
+    lines = ["## Table 1 against a common pool of evaders", "",
+             "Per seed, each pursuer against every learned evader of that seed's Table 1 (cross-play, its own "
+             "included) and the reference evaders (flee, random steering), on the same held-out episodes; the "
+             "mean P_win over the pool beside the paper's own-evader P_win (IQM over seeds).", ""]
+    lines += _header(["model", "seeds", "own evader", "common pool"])
+    lines += [table_row([n, str(sum(n in s.own for s in results.pool)), _number(own[n]), _number(pool[n])])
+              for n in names]
+    taus = ", ".join(f"seed {s.seed}: {_number(s.kendall_tau)}" for s in results.pool)
+    lines += ["", f"Kendall's tau between the two orders: {taus}; of the IQMs: "
+              f"{_number(rank_agreement([own[n] for n in names], [pool[n] for n in names]))}.", ""]
+    return lines
+
+
 def results_markdown(results: Results, links: Mapping[str, str], *, source: str) -> str:
     plan = results.plan
     lines = [f"# The SHADOW paper reproduced: {plan.budget} budget, seeds {', '.join(str(s) for s in plan.seeds)}",
@@ -144,6 +164,8 @@ def results_markdown(results: Results, links: Mapping[str, str], *, source: str)
         for name in (INTERVALS_FIGURE, PROFILE_FIGURE):
             if name in links:
                 lines += [f"![{name}]({links[name]})", ""]
+    if results.pool:
+        lines += pool_lines(results)
     for part in ("ablate-opponent-model", "ablate-lstm"):
         rows = results.parts.get(part)
         if rows:
@@ -218,6 +240,8 @@ def results_json(results: Results, files: Sequence[Path] = ()) -> dict:
                    for c in results.claims],
         "parts": {part: configurations(rows) for part, rows in results.parts.items()},
         "paper_table1": PAPER_TABLE1, "best_baseline": results.best_baseline,
+        "pool": [{"seed": p.seed, "evaders": p.evaders, "own": p.own, "pool": p.pool, "kendall_tau": p.kendall_tau}
+                 for p in results.pool],
         "panel": [panel_json(panel) for panel in results.panel],
         "sensitivity": None if results.sensitivity is None else {
             "models": list(results.sensitivity.models),
