@@ -215,3 +215,15 @@ def test_ablation_switches_match_the_ablation_table():
             values.append(node)
         assert tuple(values) == (pursuer, evader), configuration
     assert isinstance(budget_config("quick")({"name": "shadow"}), PEECConfig)
+
+
+def test_an_unmeasured_cpu_kind_leaves_the_total_out_and_counts_it():
+    from peecctl.core.experiments.rates import estimate_plan
+
+    p = plan(seeds=(0,), parts=("table1", "panel"))
+    shadow = budget_config("quick")({"name": "shadow"})
+    jobs, analyses, totals = estimate_plan(p, None, "other", shadow)
+    assert totals["seconds"] == 0.0 and totals["unknown"] == 12 + 1 and totals["cpu_kind"] == "other"
+    jobs, analyses, totals = estimate_plan(p, None, "avx512-bf16", shadow)
+    assert totals["unknown"] == 0 and totals["seconds"] == pytest.approx(
+        sum(j["seconds"] for j in jobs) + analyses[0]["seconds"])

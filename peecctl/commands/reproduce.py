@@ -114,48 +114,14 @@ def _hours(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
 
-def plan_estimates(plan, store) -> tuple[list[dict], list[dict], dict]:
-    """(job rows, analysis rows, totals) of the plan with their estimated seconds on this machine."""
+def _print_plan(plan, store, as_json: bool) -> None:
     # lazy: the command's library loads when it runs, not when the CLI starts
-    from peecctl.core.experiments.rates import Rates, store_seconds
+    from peecctl.core.experiments.rates import estimate_plan
     from peecctl.core.experiments.reproduce import EXPLOIT_PROFILE, SHADOW
     from peecctl.core.foundation.machine import cpu_kind
 
-    kind = cpu_kind()
-    finished: dict[str, str] = {}
-    measured: dict[str, float] = {}
-    if store is not None:
-        measured = store_seconds(store, plan.experiment)
-        if plan.experiment in set(store.experiments()["name"]):
-            runs = store.runs(experiment=plan.experiment, status="FINISHED")
-            finished = dict(zip(runs["name"], runs["id"], strict=True))
-    rates = Rates(kind, plan.budget, measured)
-    exploit_rates = Rates(kind, EXPLOIT_PROFILE)
-    jobs = []
-    for planned in plan.jobs:
-        estimate = rates.job(planned.configuration, planned.job.peec_config())
-        done = planned.job.name in finished
-        jobs.append({"job": planned.job.name, "parts": ", ".join(f"{p}: {row}" for p, row in planned.uses),
-                     "status": "FINISHED" if done else "to do", "seconds": 0.0 if done else estimate.seconds,
-                     "estimate_s": estimate.seconds, "source": estimate.source})
-    analyses = []
-    for step in plan.analyses:
-        play = rates.held_out(step.held_out_episodes)
-        seconds, source = play.seconds, play.source
-        if step.best_responses:
-            response = exploit_rates.job(SHADOW, budget_config(EXPLOIT_PROFILE)({"name": SHADOW}))
-            seconds += step.best_responses * response.seconds
-            source = f"{play.source}; best responses: {response.source}"
-        analyses.append({"part": step.part, "what": step.text, "held_out_episodes": step.held_out_episodes,
-                         "best_responses": step.best_responses, "seconds": seconds, "source": source})
-    total = sum(j["seconds"] for j in jobs) + sum(a["seconds"] for a in analyses)
-    totals = {"cpu_kind": kind, "machine": rates.machine, "jobs": len(jobs),
-              "jobs_finished": sum(j["status"] == "FINISHED" for j in jobs), "seconds": total}
-    return jobs, analyses, totals
-
-
-def _print_plan(plan, store, as_json: bool) -> None:
-    jobs, analyses, totals = plan_estimates(plan, store)
+    response = budget_config(EXPLOIT_PROFILE)({"name": SHADOW})
+    jobs, analyses, totals = estimate_plan(plan, store, cpu_kind(), response)
     if as_json:
         print_json({"budget": plan.budget, "seeds": list(plan.seeds), "parts": list(plan.parts),
                     "added": {k: list(v) for k, v in plan.added.items()}, "experiment": plan.experiment,
@@ -171,11 +137,10 @@ def _print_plan(plan, store, as_json: bool) -> None:
         typer.echo(f"note: {part} added: {', '.join(needers)} need(s) its runs")
     for note in plan.notes:
         typer.echo(f"note: {note}")
-    unknown = [j["job"] for j in jobs if j["status"] != "FINISHED" and not math.isfinite(j["seconds"])]
     machine = totals["machine"] or "no measured rates for this kind"
     typer.echo(f"{totals['jobs']} training jobs ({totals['jobs_finished']} finished), {len(analyses)} analyses: about "
                f"{_hours(totals['seconds'])} of this machine ({totals['cpu_kind']}: {machine})"
-               + (f"; {len(unknown)} job(s) of unknown cost not counted" if unknown else ""))
+               + (f"; {totals['unknown']} part(s) of unknown cost not counted" if totals["unknown"] else ""))
 
 
 def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, exploit_base, out, export) -> None:

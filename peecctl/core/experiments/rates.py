@@ -20,6 +20,7 @@ from importlib import resources
 import pandas as pd
 import tomllib
 
+from peecctl.core.experiments.reproduce import EXPLOIT_PROFILE, SHADOW
 from peecctl.core.foundation.config import config_hash, from_dict, from_stored
 
 RATES_FILE = "rates.toml"
@@ -95,3 +96,41 @@ class Rates:
         if rate is None:
             return Estimate(math.nan, f"not measured on {self.kind} at the {self.budget} budget")
         return Estimate(float(rate) * episodes / 1000.0, f"measured on {self.kind}")
+
+
+def estimate_plan(plan, store, kind: str, response_config) -> tuple[list[dict], list[dict], dict]:
+    """(job rows, analysis rows, totals) of a reproduction plan with their estimated seconds on a
+    machine of ``kind``; ``store`` (or None) gives its FINISHED jobs and their measured seconds;
+    ``response_config``: the config of exploit's best responses (priced as SHADOW's job of the
+    exploit budget). The total leaves unknown estimates out (``totals["unknown"]`` counts them)."""
+    finished: dict[str, str] = {}
+    measured: dict[str, float] = {}
+    if store is not None:
+        measured = store_seconds(store, plan.experiment)
+        if plan.experiment in set(store.experiments()["name"]):
+            runs = store.runs(experiment=plan.experiment, status="FINISHED")
+            finished = dict(zip(runs["name"], runs["id"], strict=True))
+    rates = Rates(kind, plan.budget, measured)
+    responses = Rates(kind, EXPLOIT_PROFILE).job(SHADOW, response_config)
+    jobs = []
+    for planned in plan.jobs:
+        estimate = rates.job(planned.configuration, planned.job.peec_config())
+        done = planned.job.name in finished
+        jobs.append({"job": planned.job.name, "parts": ", ".join(f"{p}: {row}" for p, row in planned.uses),
+                     "status": "FINISHED" if done else "to do", "seconds": 0.0 if done else estimate.seconds,
+                     "estimate_s": estimate.seconds, "source": estimate.source})
+    analyses = []
+    for step in plan.analyses:
+        play = rates.held_out(step.held_out_episodes)
+        seconds, source = play.seconds, play.source
+        if step.best_responses:
+            seconds += step.best_responses * responses.seconds
+            source = f"{play.source}; best responses: {responses.source}"
+        analyses.append({"part": step.part, "what": step.text, "held_out_episodes": step.held_out_episodes,
+                         "best_responses": step.best_responses, "seconds": seconds, "source": source})
+    parts = [row["seconds"] for row in (*jobs, *analyses)]
+    totals = {"cpu_kind": kind, "machine": rates.machine, "jobs": len(jobs),
+              "jobs_finished": sum(j["status"] == "FINISHED" for j in jobs),
+              "seconds": math.fsum(s for s in parts if math.isfinite(s)),
+              "unknown": sum(not math.isfinite(s) for s in parts)}
+    return jobs, analyses, totals
