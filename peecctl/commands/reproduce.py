@@ -146,7 +146,6 @@ def _print_plan(plan, store, as_json: bool) -> None:
 def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, exploit_base, out, export) -> None:
     # lazy: the command's library loads when it runs, not when the CLI starts
     from peecctl.core.experiments.executors import (
-        SweepInterrupted,
         make_executor,
         plan_sweep,
         run_sweep,
@@ -175,9 +174,9 @@ def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, 
                                 "error"])
             results = analyse(store, plan, exploit_base=exploit_base, train_responses=train_responses, device=device,
                               prepare=set_threads, announce=announce)
-        except SweepInterrupted as stop:
-            typer.echo(f"{stop}: the unfinished runs are KILLED; `peecctl reproduce` with the same options and "
-                       "--resume continues", err=True)
+        except KeyboardInterrupt as stop:  # in a sweep (SweepInterrupted: its runs are KILLED) or an analysis
+            typer.echo(f"{stop or 'stopped by Ctrl-C'}: the unfinished runs are KILLED, the analyses' stored records "
+                       "kept; `peecctl reproduce` with the same options and --resume continues", err=True)
             raise typer.Exit(130) from None
     files = write_results_report(results, out, source=display_url(store.url)) if out is not None else []
     bundles = export_bundles(store, plan, results, export) if export is not None else []
