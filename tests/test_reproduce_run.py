@@ -29,6 +29,8 @@ from peecctl.core.store import Store
 from tests.conftest import TINY_SET
 
 TINY = [*TINY_SET, "--set", "training.episodes=16", "--set", "training.validate_every=4"]
+#: one worker runs this module, so its module fixture (a plan with best responses) is built once
+pytestmark = pytest.mark.xdist_group("reproduce")
 EVAL = 6
 
 
