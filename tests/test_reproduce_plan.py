@@ -11,12 +11,13 @@ from typer.testing import CliRunner
 from peecctl.cli import app
 from peecctl.commands.reproduce import budget_config
 from peecctl.core.experiments.ablation import ABLATIONS
-from peecctl.core.experiments.rates import Rates, recipe_key, store_seconds
+from peecctl.core.experiments.rates import Rates, store_seconds
 from peecctl.core.experiments.reproduce import (
     PARTS,
     experiment_name,
     parse_parts,
     plan_reproduction,
+    recipe_key,
 )
 from peecctl.core.foundation.config import PEECConfig, to_dict
 from peecctl.core.foundation.errors import UsageError

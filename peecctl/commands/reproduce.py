@@ -71,8 +71,6 @@ def reproduce(
     budget = parse_budget(budget)
     parts = parse_parts(only)
     seed_list = parse_seeds(seeds)
-    if seed_list is not None and not seed_list:
-        raise UsageError("--seeds is empty: give at least one seed, e.g. --seeds 0,1,2")
     seed_list = list(range(MIN_SEEDS[budget])) if seed_list is None else seed_list
     check_executor(executor, workers=workers, address=address)
     check_held_out(eval_episodes, None, out, episodes_option="--eval-episodes")

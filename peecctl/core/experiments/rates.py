@@ -20,8 +20,9 @@ from importlib import resources
 import pandas as pd
 import tomllib
 
-from peecctl.core.experiments.reproduce import EXPLOIT_PROFILE, SHADOW
-from peecctl.core.foundation.config import config_hash, from_dict, from_stored
+from peecctl.core.experiments.reproduce import EXPLOIT_PROFILE, SHADOW, recipe_key
+from peecctl.core.experiments.reproduce_steps import finished_runs
+from peecctl.core.foundation.config import from_stored
 
 RATES_FILE = "rates.toml"
 
@@ -42,11 +43,6 @@ def shipped_rates() -> dict:
     """``rates.toml``: CPU kind -> {"machine": text, budget -> {"job": {configuration: s}, "held_out_per_1000": s}}."""
     text = (resources.files("peecctl.core.experiments") / RATES_FILE).read_text()
     return tomllib.loads(text)
-
-
-def recipe_key(config) -> str:
-    """A config's hash with its seed set to 0: the runs of one configuration share it."""
-    return config_hash(from_dict({"training": {"seed": 0}}, config))
 
 
 def store_seconds(store, experiment: str | None = None) -> dict[str, float]:
@@ -103,13 +99,8 @@ def estimate_plan(plan, store, kind: str, response_config) -> tuple[list[dict], 
     machine of ``kind``; ``store`` (or None) gives its FINISHED jobs and their measured seconds;
     ``response_config``: the config of exploit's best responses (priced as SHADOW's job of the
     exploit budget). The total leaves unknown estimates out (``totals["unknown"]`` counts them)."""
-    finished: dict[str, str] = {}
-    measured: dict[str, float] = {}
-    if store is not None:
-        measured = store_seconds(store, plan.experiment)
-        if plan.experiment in set(store.experiments()["name"]):
-            runs = store.runs(experiment=plan.experiment, status="FINISHED")
-            finished = dict(zip(runs["name"], runs["id"], strict=True))
+    finished = finished_runs(store, plan) if store is not None else {}
+    measured = store_seconds(store, plan.experiment) if store is not None else {}
     rates = Rates(kind, plan.budget, measured)
     responses = Rates(kind, EXPLOIT_PROFILE).job(SHADOW, response_config)
     jobs = []

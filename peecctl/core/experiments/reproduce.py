@@ -101,8 +101,9 @@ def part_configs(part: str, base: Callable[[dict], PEECConfig]) -> dict[str, PEE
     return {f"{kind}-{slug(name)}": cfg for name, cfg in ablation_configs(kind, base({"name": SHADOW})).items()}
 
 
-def _recipe_key(config: PEECConfig) -> str:
-    """The config without its seed: two parts' configurations that train the same thing share it."""
+def recipe_key(config: PEECConfig) -> str:
+    """A config's hash with its seed set to 0: two parts' configurations that train the same thing,
+    and the runs of one configuration, share it."""
     return config_hash(from_dict({"training": {"seed": 0}}, config))
 
 
@@ -178,14 +179,14 @@ def plan_reproduction(budget: str, seeds: Sequence[int], parts: Sequence[str],
                 rows["table1"] = None if wanted is None or known is None else known | wanted
     training = [p for p in TRAINING_PARTS if p in rows]
 
-    canonical = {_recipe_key(c): name for name, c in part_configs("table1", base).items()}
+    canonical = {recipe_key(c): name for name, c in part_configs("table1", base).items()}
     by_recipe: dict[str, tuple[str, PEECConfig, list[tuple[str, str]]]] = {}
     for part in training:
         for name, config in part_configs(part, base).items():
             if rows[part] is not None and name not in rows[part]:
                 continue
             row = name if part == "table1" else next(c for c in CONFIGURATIONS if name.endswith(slug(c)))
-            key = _recipe_key(config)
+            key = recipe_key(config)
             if key in by_recipe:
                 by_recipe[key][2].append((part, row))
             else:
