@@ -304,3 +304,14 @@ def test_import_table_is_its_json(store, tmp_path):
     (table,), data, _ = tables_and_json(tmp_path / "target.db", "import", bundle)
     assert_rows_in(table, data)
     assert [r["imported"] for r in data] == [False, False]  # the table's import came first: the second is a no-op
+
+
+def test_reproduce_dry_run(store):
+    """The plan's two tables (training jobs, then the analyses) are its JSON's jobs and analyses."""
+    db, _, _ = store
+    tables, data, _ = tables_and_json(db, "reproduce", "--dry-run", "--seeds", "0,1", "--only", "table1,exploit")
+    jobs, analyses = tables
+    assert_rows_in(jobs, data["jobs"])
+    assert_rows_in(analyses, data["analyses"])
+    assert jobs.column("job") == [j["job"] for j in data["jobs"]]
+    assert analyses.column("part") == [a["part"] for a in data["analyses"]]

@@ -16,6 +16,7 @@ from peecctl.core.experiments.reproduce import (
     PARTS,
     experiment_name,
     parse_parts,
+    parse_rows,
     plan_reproduction,
     recipe_key,
 )
@@ -117,6 +118,25 @@ def test_parse_parts_keeps_protocol_order_and_refuses_bad_names():
         plan_reproduction("quick", [], PARTS, budget_config("quick"))
 
 
+def test_rows_train_a_part_of_table1_with_shadows_always_and_keep_the_other_parts():
+    base = budget_config("default")
+    assert parse_rows(None, base) is None
+    assert parse_rows("pdqn,periodic-k40,no-comm", base) == ("shadow", "no-comm", "periodic-k40", "pdqn")
+    for bad in ("pdqn,", "periodic-k45", "SHADOW"):
+        with pytest.raises(UsageError, match="--rows"):
+            parse_rows(bad, base)
+    rows = parse_rows("periodic-k40,no-comm,pdqn,mhppo", base)
+    p = plan_reproduction("default", [0, 1, 2], ("table1", "ablate-opponent-model"), base, table1_rows=rows)
+    names = [j.configuration for j in p.jobs if j.seed == 0]
+    assert names == ["shadow", "no-comm", "periodic-k40", "mhppo", "pdqn", "opponent-model-neither",
+                     "opponent-model-pursuer-only", "opponent-model-evader-only"]
+    assert len(p.jobs) == 8 * 3
+    assert p.notes[0] == "Table 1 trains 5 of its 12 rows (--rows): shadow, no-comm, periodic-k40, mhppo, pdqn"
+    # exploit alone trains SHADOW's runs only, whatever the rows
+    p = plan_reproduction("quick", [0], ("exploit",), budget_config("quick"), table1_rows=rows)
+    assert [j.configuration for j in p.jobs] == ["shadow"]
+
+
 def test_rates_come_from_the_store_first_then_the_shipped_table():
     shadow = budget_config("quick")({"name": "shadow"})
     table = {"k": {"machine": "m", "quick": {"job": {"shadow": 100.0, "pdqn": 50.0}, "held_out_per_1000": 10.0}}}
@@ -189,6 +209,7 @@ def test_dry_run_counts_the_stores_finished_jobs(tmp_path, monkeypatch):
     (["--seeds", "0,x"], "--seeds '0,x'"),
     (["--seeds", "1,1"], "repeats a seed"),
     (["--executor", "slurm"], "slurm"),
+    (["--rows", "periodic-k45"], "--rows 'periodic-k45'"),
 ])
 def test_bad_options_exit_2_with_one_line_and_start_nothing(tmp_path, monkeypatch, args, message):
     monkeypatch.chdir(tmp_path)

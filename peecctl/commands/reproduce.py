@@ -36,6 +36,7 @@ def reproduce(
     budget: Annotated[str, typer.Option("--budget", help="quick (the quick profile), default (20,000 episodes of the default recipe) or paper (--profile paper).")] = "quick",
     seeds: Annotated[str | None, typer.Option("--seeds", metavar="S1,S2,...", help="Training seeds (default: SPEC 8's least, 0-4 at the quick budget, 0-2 at the others).")] = None,
     only: Annotated[str | None, typer.Option("--only", metavar="PART,...", help=PARTS_HELP)] = None,
+    rows: Annotated[str | None, typer.Option("--rows", metavar="ROW,...", help="Table 1's rows to train, e.g. periodic-k40,no-comm,pdqn,mhppo (default: all 12; SHADOW's always).")] = None,
     executor: Annotated[str, typer.Option("--executor", help="local (processes of this machine) or ray.")] = "local",
     workers: Annotated[int | None, typer.Option("--workers", help="--executor local: processes (default: the machine's cores).")] = None,
     address: Annotated[str | None, typer.Option("--address", help="--executor ray: the cluster's address (default: start a local Ray).")] = None,
@@ -65,6 +66,7 @@ def reproduce(
         SHADOW,
         parse_budget,
         parse_parts,
+        parse_rows,
         plan_reproduction,
     )
 
@@ -77,8 +79,9 @@ def reproduce(
     if export is not None and not export.is_dir():
         raise UsageError(f"--export {export}: not a folder; create it first (e.g. mkdir -p {export})")
     device = resolve_device(device)
-    plan = plan_reproduction(budget, seed_list, parts, budget_config(budget, set_), eval_episodes=eval_episodes,
-                             device=device, experiment=experiment)
+    base = budget_config(budget, set_)
+    plan = plan_reproduction(budget, seed_list, parts, base, eval_episodes=eval_episodes, device=device,
+                             experiment=experiment, table1_rows=parse_rows(rows, base))
     if dry_run:
         store = _existing_store(ctx, db)
         _print_plan(plan, store, as_json)

@@ -152,12 +152,28 @@ class Plan:
         return [p.job for p in self.jobs]
 
 
+def parse_rows(text: str | None, base: Callable[[dict], PEECConfig]) -> tuple[str, ...] | None:
+    """``--rows periodic-k40,no-comm`` -> Table 1's rows in table order, SHADOW's always among them
+    (the protocol is about it); None: every row."""
+    if text is None:
+        return None
+    known = list(part_configs("table1", base))
+    names = [n.strip() for n in str(text).split(",")]
+    unknown = [n for n in names if n not in known]
+    if unknown or "" in names:
+        bad = ", ".join(repr(n) for n in unknown) or repr(text)
+        raise UsageError(f"--rows {bad}: give Table 1's rows separated by commas, from {', '.join(known)}")
+    return tuple(n for n in known if n in names or n == SHADOW)
+
+
 def plan_reproduction(budget: str, seeds: Sequence[int], parts: Sequence[str],
                       base: Callable[[dict], PEECConfig], *, eval_episodes: int = 500,
-                      eval_seed: int | None = None, device: str = "cpu", experiment: str | None = None) -> Plan:
+                      eval_seed: int | None = None, device: str = "cpu", experiment: str | None = None,
+                      table1_rows: Sequence[str] | None = None) -> Plan:
     """The plan of ``parts`` at ``budget`` for ``seeds``; ``base(method)`` is the budget's config of a
     method (``{"name": "periodic", "k": 40}``); ``experiment``: the training jobs' (default
-    :func:`experiment_name`). Refuses an empty seed list and unknown names."""
+    :func:`experiment_name`); ``table1_rows``: Table 1's rows to train (:func:`parse_rows`; None:
+    all). Refuses an empty seed list and unknown names."""
     parse_budget(budget)
     if not seeds:
         raise UsageError("--seeds is empty: give at least one seed, e.g. --seeds 0,1,2")
@@ -178,6 +194,9 @@ def plan_reproduction(budget: str, seeds: Sequence[int], parts: Sequence[str],
                 known = rows.get("table1", set())
                 rows["table1"] = None if wanted is None or known is None else known | wanted
     training = [p for p in TRAINING_PARTS if p in rows]
+    if table1_rows is not None and "table1" in rows:
+        wanted = rows["table1"]
+        rows["table1"] = set(table1_rows) if wanted is None else wanted & set(table1_rows) | {SHADOW}
 
     canonical = {recipe_key(c): name for name, c in part_configs("table1", base).items()}
     by_recipe: dict[str, tuple[str, PEECConfig, list[tuple[str, str]]]] = {}
@@ -232,6 +251,9 @@ def plan_reproduction(budget: str, seeds: Sequence[int], parts: Sequence[str],
                                  len(shadow) * (references + len(EXPLOIT_SEEDS) * len(EXPLOIT_ROLES)) * eval_episodes,
                                  responses))
     notes = []
+    if table1_rows is not None and "table1" in rows:
+        notes.append(f"Table 1 trains {len(rows['table1'])} of its {len(canonical)} rows (--rows): "
+                     f"{', '.join(n for n in canonical.values() if n in rows['table1'])}")
     if n_seeds < MIN_SEEDS[budget]:
         notes.append(f"SPEC 8 asks for at least {MIN_SEEDS[budget]} seeds at the {budget} budget; "
                      f"{n_seeds} given: the verdicts rest on fewer")
