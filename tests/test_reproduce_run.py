@@ -228,3 +228,26 @@ def test_table1_against_a_common_pool_per_seed(exploited, tmp_path):
         assert 0.0 <= seed.pool[name] <= 1.0
     again = run_pool(store, plan, finished)  # every cell stored: the same numbers, nothing played
     assert again[0].pool == seed.pool
+
+
+def test_the_results_tables_are_in_the_results_json(exploited, tmp_path):
+    """`peecctl report --experiment reproduce-quick` prints Table 1's IQMs; its --json carries each row."""
+    from peecctl.core.analysis.metrics import format_value
+
+    db, out = exploited
+    shown = []
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("peecctl.commands.reproduce.render",
+                      lambda rows, **options: shown.append((options.get("title"), rows)))
+        report = cli("--db", db, "report", "--experiment", "reproduce-quick", "--out", tmp_path / "r.md")
+    assert report.exit_code == 0, report.output
+    ((title, rows),) = shown  # one Table 1 row and no claim: one table
+    assert title.startswith("Table 1")
+    (entry,) = out["parts"]["table1"]
+    (row,) = rows
+    assert row["model"] == entry["configuration"] and row["seeds"] == len(entry["seeds"])
+    for metric in ("P_win", "P_shot"):
+        low_high = entry["ci95"][metric]
+        assert row[metric] == ("—" if low_high is None else
+                               f"{format_value(entry['iqm'][metric])} [{format_value(low_high[0])}, "
+                               f"{format_value(low_high[1])}]")
