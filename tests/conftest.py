@@ -74,6 +74,9 @@ TINY_TRAINING = [
     # co-trained in every lane, so every learner sees all 8 lanes within a tiny budget; the default's
     # lanes against reference players are tested in test_recipe.py
     "training.opponents.reference_fraction=0",
+    # no validation against reference players (2 x 2 x 25 episodes a validation), no weight averaging and the
+    # single best validation: each has its own tests (test_league.py, test_recipe.py)
+    "training.validation_reference_episodes=0", "training.policy_average=1", "training.best_window=1",
 ]
 
 

@@ -117,7 +117,10 @@ def test_the_quick_profile_is_the_default_recipe_at_small_sizes_with_its_measure
     assert changed == {**sizes, "agents.pursuer.ppo.imitation": 5.0, "agents.pursuer.ppo.lr": 3e-3,
                        "agents.pursuer.ppo.epochs": 4, "agents.pursuer.ppo.minibatches": 8,
                        "agents.pursuer.ppo.activation": "tanh", "agents.evader.td3.imitation": 0.4,
-                       "agents.pursuer.shot_penalty": 0.0}
+                       "agents.pursuer.shot_penalty": 0.0,
+                       # four validations: no averaging, no window, no reference validation (quick.toml)
+                       "training.policy_average": 1, "training.best_window": 1,
+                       "training.validation_reference_episodes": 0}
 
 
 def test_the_paper_profile_holds_the_papers_table_field_by_field():

@@ -6,6 +6,7 @@ import pandas as pd
 import pytest
 import torch
 
+from peecctl.commands.train import profile_file
 from peecctl.core.foundation.config import PEECConfig, load_config
 from peecctl.core.foundation.errors import ConfigError
 from peecctl.core.learning.training import CoTraining, MemorySink
@@ -16,9 +17,12 @@ LEAGUE = ["training.opponents.reference_fraction=0.25", "training.opponents.past
           "training.validation_reference_episodes=2", "training.best_window=2"]
 
 
-def test_the_new_fields_default_to_the_earlier_behaviour_and_check_their_range():
+def test_the_new_fields_default_to_the_measured_recipe_and_check_their_range():
     t = PEECConfig().training
-    assert t.opponents.past_weighting == "uniform" and t.validation_reference_episodes == 0 and t.best_window == 1
+    assert t.opponents.past_weighting == "uniform" and t.validation_reference_episodes == 25 and t.best_window == 4
+    for profile in ("quick", "paper"):  # the profiles keep the recipe they were measured with
+        p = load_config(profile_file(profile)).training
+        assert (p.validation_reference_episodes, p.best_window, p.policy_average) == (0, 1, 1)
     assert t.validation_reference_pursuer == ("scripted-k0", "scripted-k40")
     assert t.validation_reference_evader == ("flee", "random-steering")
     for value, says in (("training.opponents.past_weighting=hardest", "past_weighting"),
@@ -211,7 +215,7 @@ def test_a_checkpoint_with_weight_averaging_is_the_mean_of_the_last_validations_
     from peecctl.core.foundation.serialization import unpack
     from peecctl.core.learning.averaging import average_states
 
-    assert PEECConfig().training.policy_average == 1
+    assert PEECConfig().training.policy_average == 5
     with pytest.raises(ConfigError, match="policy_average"):
         load_config(None, ["training.policy_average=0"])
     config = tiny_config("training.policy_average=3", episodes=40)

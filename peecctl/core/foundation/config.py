@@ -403,9 +403,9 @@ class TrainingConfig:
              "docs/performance.md)", ge=1)
     validation_episodes: int = _field(50, "episodes of one validation (fixed seeds, deterministic policies)", ge=1)
     validation_reference_episodes: int = _field(
-        0, "at every validation, also play each learner this many episodes (the first of the validation seeds) against "
-           "each of training.validation_reference_pursuer / _evader: curves reference/..., and the score "
-           "--checkpoint best ranks (0: off, validation plays the co-trained pair only; docs/training.md)", ge=0)
+        25, "at every validation, also play each learner this many episodes (the first of the validation seeds) against "
+            "each of training.validation_reference_pursuer / _evader: curves reference/..., and the score "
+            "--checkpoint best ranks (0: off, validation plays the co-trained pair only; docs/training.md)", ge=0)
     validation_reference_pursuer: Names = _field(
         ("scripted-k0", "scripted-k40"), "the scripted pursuers the learned evader validates against "
                                          "(training.validation_reference_episodes)",
@@ -414,12 +414,12 @@ class TrainingConfig:
         TRAINING_REFERENCE_EVADERS, "the scripted evaders the learned pursuer validates against",
         min_items=1, pattern=("|".join(TRAINING_REFERENCE_EVADERS), ", ".join(TRAINING_REFERENCE_EVADERS)))
     policy_average: int = _field(
-        1, "the policy each validation plays and each checkpoint stores (what eval, the panel and the past "
+        5, "the policy each validation plays and each checkpoint stores (what eval, the panel and the past "
            "opponents meet): the mean of the learners' acting weights at the last this many validations, "
            "stochastic weight averaging over checkpoints; the learners go on from their own weights "
-           "(1: the current weights)", ge=1)
+           "(1: the current weights; 5 measured on 5 seeds, docs/recipe.md)", ge=1)
     best_window: int = _field(
-        1, "--checkpoint best: the checkpoint that ends the run of this many consecutive validations with the highest "
+        4, "--checkpoint best: the checkpoint that ends the run of this many consecutive validations with the highest "
            "mean score (reference/score where the run validates against reference players, else validation/P_win); "
            "1: the single highest validation", ge=1)
     parallel_episodes: int = _field(256, "training episodes played at once (lanes of the batched game); the TD3 and PPO schedules in docs/learners.md assume 256", ge=1)
