@@ -72,15 +72,21 @@ def parse_budget(text: str) -> str:
     return text
 
 
+def _names(option: str, text: str, known: Sequence[str], what: str) -> list[str]:
+    """``a,b`` -> its names, each one of ``known``; else a usage error naming ``option``."""
+    names = [n.strip() for n in str(text).split(",")]
+    unknown = [n for n in names if n not in known]
+    if unknown or "" in names:
+        bad = ", ".join(repr(n) for n in unknown) or repr(text)
+        raise UsageError(f"{option} {bad}: give {what} separated by commas, from {', '.join(known)}")
+    return names
+
+
 def parse_parts(text: str | None) -> tuple[str, ...]:
     """``--only table1,panel`` -> the parts in protocol order; None: every part."""
     if text is None:
         return PARTS
-    names = [p.strip() for p in str(text).split(",")]
-    unknown = [n for n in names if n not in PARTS]
-    if unknown or not names or "" in names:
-        bad = ", ".join(repr(n) for n in unknown) or repr(text)
-        raise UsageError(f"--only {bad}: give parts separated by commas, from {', '.join(PARTS)}")
+    names = _names("--only", text, PARTS, "parts")
     if len(set(names)) != len(names):
         raise UsageError(f"--only {text!r} names a part twice")
     return tuple(p for p in PARTS if p in names)
@@ -158,11 +164,7 @@ def parse_rows(text: str | None, base: Callable[[dict], PEECConfig]) -> tuple[st
     if text is None:
         return None
     known = list(part_configs("table1", base))
-    names = [n.strip() for n in str(text).split(",")]
-    unknown = [n for n in names if n not in known]
-    if unknown or "" in names:
-        bad = ", ".join(repr(n) for n in unknown) or repr(text)
-        raise UsageError(f"--rows {bad}: give Table 1's rows separated by commas, from {', '.join(known)}")
+    names = _names("--rows", text, known, "Table 1's rows")
     return tuple(n for n in known if n in names or n == SHADOW)
 
 
