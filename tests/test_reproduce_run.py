@@ -90,6 +90,39 @@ def test_a_plan_killed_mid_job_resumes_without_redoing_finished_jobs(tmp_path):
     assert (after["status"] == "FINISHED").sum() == 4
 
 
+def test_a_plan_stopped_by_sigterm_exports_its_finished_runs(tmp_path):
+    """SIGTERM once a job has finished: exit 130, the unfinished runs KILLED, and --export's bundle
+    holds exactly the FINISHED runs, so `peecctl import` + `--resume` go on elsewhere."""
+    import subprocess
+    import sys
+
+    db, results = tmp_path / "runs.db", tmp_path / "results"
+    results.mkdir()
+    child = subprocess.Popen([sys.executable, "-c", "from peecctl.cli import main; main()", "--db", str(db),
+                              "reproduce", "--seeds", "0", "--only", "ablate-lstm", "--workers", "1",
+                              "--eval-episodes", str(EVAL), *TINY, "--export", str(results)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and child.poll() is None:
+        try:
+            if len(Store(str(db)).runs(experiment="reproduce-quick", status="FINISHED")):
+                break
+        except Exception:  # the driver is writing the schema or a result: look again
+            pass
+        time.sleep(0.1)
+    child.send_signal(signal.SIGTERM)
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 130, err
+    runs = Store(str(db)).runs(experiment="reproduce-quick")
+    finished = sorted(runs.loc[runs["status"] == "FINISHED", "id"])
+    assert finished and set(runs["status"]) <= {"FINISHED", "KILLED"} and len(finished) < 4
+    (bundle,) = results.iterdir()
+    assert bundle.name == "reproduce-quick-seed0.bundle.db.gz" and "wrote" in err
+    fresh = tmp_path / "fresh.db"
+    imported = json.loads(cli("--db", fresh, "import", bundle, "--json").stdout)
+    assert sorted(r["id"] for r in imported) == finished
+
+
 @pytest.fixture(scope="module")
 def exploited(tmp_path_factory):
     """A store where `reproduce --only exploit,uncertainty` ran on seed 0: SHADOW's run, its best responses."""
@@ -190,8 +223,12 @@ def test_the_exported_bundles_carry_the_results_to_a_new_store(exploited, tmp_pa
     db, out = exploited
     names = sorted(b["file"].rsplit("/", 1)[-1] for b in out["bundles"])
     run_id = out["jobs"][0]["run"]
-    assert names == [f"exploit-{run_id}.bundle.db", "reproduce-quick.bundle.db"]
+    assert names == [f"exploit-{run_id}.bundle.db.gz", "reproduce-quick-seed0.bundle.db.gz"]
     assert all(b["checkpoints"] == 0 for b in out["bundles"])
+    # the per-step series only where the uncertainty part reads them: SHADOW's plain held-out set
+    series = {b["file"].rsplit("/", 1)[-1]: b["series_sets"] for b in out["bundles"]}
+    assert series == {f"exploit-{run_id}.bundle.db.gz": [],
+                      "reproduce-quick-seed0.bundle.db.gz": [[run_id, f"heldout-n{EVAL}-s20240601"]]}
     fresh = tmp_path / "fresh.db"
     for bundle in out["bundles"]:
         assert cli("--db", fresh, "import", bundle["file"]).exit_code == 0
@@ -199,6 +236,11 @@ def test_the_exported_bundles_carry_the_results_to_a_new_store(exploited, tmp_pa
     assert report.exit_code == 0, report.output
     data = json.loads(report.stdout)
     assert data["exploit"] == out["exploit"] and data["parts"]["table1"][0]["runs"] == {"0": run_id}
+    # the uncertainty analysis reads the same series in the new store
+    plan = plan_reproduction("quick", [0], ("uncertainty",), budget_config("quick", TINY[1::2]), eval_episodes=EVAL)
+    ours, theirs = (run_uncertainty(Store(str(d)), plan, finished_runs(Store(str(d)), plan), None)[0][run_id]
+                    for d in (fresh, db))
+    assert ours.counts == theirs.counts and ours.correlation == theirs.correlation
 
 
 def test_table1_against_a_common_pool_per_seed(exploited, tmp_path):

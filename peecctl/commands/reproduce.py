@@ -46,7 +46,7 @@ def reproduce(
     experiment: Annotated[str | None, typer.Option("--experiment", help="The experiment of the training jobs (default: reproduce-BUDGET).")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the plan (its jobs, analyses and estimated time) and change nothing.")] = False,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto (every worker).")] = "cpu",
-    export: Annotated[Path | None, typer.Option("--export", metavar="DIR", help="Write the finished runs as bundles without checkpoints into DIR (reproduce-BUDGET.bundle.db and each exploit-RUN.bundle.db), for `peecctl import` anywhere.")] = None,
+    export: Annotated[Path | None, typer.Option("--export", metavar="DIR", help="Write the finished runs as gzip-compressed bundles without checkpoints into DIR (one reproduce-BUDGET-seedS.bundle.db.gz per seed, each exploit-RUN.bundle.db.gz), for `peecctl import` anywhere.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.md", help="Write the results report (figures in <stem>_files/, marl-eval's JSON in <stem>_marl_eval.json).")] = None,
     db: Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")] = None,
     as_json: JsonFlag = False,
@@ -176,11 +176,14 @@ def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, 
             results = analyse(store, plan, exploit_base=exploit_base, train_responses=train_responses, device=device,
                               prepare=set_threads, announce=announce)
         except KeyboardInterrupt as stop:  # in a sweep (SweepInterrupted: its runs are KILLED) or an analysis
+            if export is not None:  # what has finished travels: a replaced machine loses no finished job
+                for bundle in export_bundles(store, plan, export):
+                    typer.echo(f"wrote {len(bundle['runs'])} run(s) to {bundle['file']}", err=True)
             typer.echo(f"{stop or 'stopped by Ctrl-C'}: the unfinished runs are KILLED, the analyses' stored records "
                        "kept; `peecctl reproduce` with the same options and --resume continues", err=True)
             raise typer.Exit(130) from None
     files = write_results_report(results, out, source=display_url(store.url)) if out is not None else []
-    bundles = export_bundles(store, plan, results, export) if export is not None else []
+    bundles = export_bundles(store, plan, export, results.uncertainty) if export is not None else []
     if as_json:
         print_json({"experiment": plan.experiment, "jobs": summaries, **results_json(results, files),
                     "bundles": bundles})
@@ -197,20 +200,43 @@ def _run(ctx, plan, *, executor, workers, address, resume, device, db, as_json, 
         raise typer.Exit(1)
 
 
-def export_bundles(store, plan, results, folder: Path) -> list[dict]:
-    """The plan's FINISHED runs as bundles without checkpoints: ``reproduce-BUDGET.bundle.db`` and,
-    per SHADOW run with best responses, ``exploit-RUN.bundle.db``; the same runs give the same bytes."""
+def export_bundles(store, plan, folder: Path, uncertainty=None) -> list[dict]:
+    """The plan's FINISHED runs as gzip-compressed bundles without checkpoints, one per seed
+    (``reproduce-BUDGET-seedS.bundle.db.gz``) and, per SHADOW run with finished best responses,
+    ``exploit-RUN.bundle.db.gz``. Only the episode sets the uncertainty part reads keep their per-step
+    series (:func:`series_sets`; ``uncertainty``: its results, run id -> result); the same runs give
+    the same bytes."""
     # lazy: the command's library loads when it runs, not when the CLI starts
     from peecctl.core.experiments.exploit import exploit_experiment
     from peecctl.core.store.bundle import export_bundle
 
-    experiments = [plan.experiment, *(exploit_experiment(run_id) for run_id in results.exploit)]
-    written = []
-    for name in experiments:
-        runs = store.runs(experiment=name, status="FINISHED")
-        if len(runs):
-            written.append(export_bundle(store, list(runs["id"]), folder / f"{name}.bundle.db"))
+    runs = store.runs(experiment=plan.experiment, status="FINISHED")
+    keep, shadow = series_sets(store, plan, runs, uncertainty or {})
+    written = [export_bundle(store, list(group["id"]), folder / f"{plan.experiment}-seed{seed}.bundle.db.gz",
+                             keep_series=keep)
+               for seed, group in runs.groupby("seed", sort=True)]
+    for name in map(exploit_experiment, shadow):
+        responses = store.runs(experiment=name, status="FINISHED")
+        if len(responses):
+            written.append(export_bundle(store, list(responses["id"]), folder / f"{name}.bundle.db.gz",
+                                         keep_series=()))
     return written
+
+
+def series_sets(store, plan, runs, uncertainty) -> tuple[set[tuple[str, str]], list[str]]:
+    """The (run, episode set) pairs the uncertainty part reads: the plain held-out sets of SHADOW's
+    runs (``heldout-n500-s20240601``, no pinned setting) and the sets of every run it analysed; and
+    SHADOW's run ids."""
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.reproduce import SHADOW
+
+    names = {p.job.name for p in plan.jobs if p.configuration == SHADOW}
+    shadow = sorted(runs.loc[runs["name"].isin(names), "id"])
+    keep = {(result.info.run_id, result.eval_set) for result in uncertainty.values()}
+    for run_id in shadow:
+        keep.update((run_id, name) for name in store.eval_sets(run_id)["eval_set"]
+                    if name.startswith("heldout-") and "+" not in name)
+    return keep, shadow
 
 
 def print_results(results) -> None:

@@ -27,6 +27,7 @@ def export(
     experiment: Annotated[str | None, typer.Option("--experiment", help="Every run of this experiment.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE|DIR", help="The bundle to write (replaced if it exists); with --format tensorboard, the folder of event files.")] = None,
     with_checkpoints: Annotated[bool, typer.Option("--with-checkpoints", help="Put the runs' checkpoint files in the bundle too (verified by sha256).")] = False,
+    no_series: Annotated[bool, typer.Option("--no-series", help="Leave out every episode's per-step series (sigma, estimate errors, t - t0; about nine tenths of a bundle): only the uncertainty analysis reads them.")] = False,
     fmt: Annotated[ExportFormat, typer.Option("--format", help="bundle (for peecctl import), tensorboard (event files) or mlflow (a tracking store).")] = ExportFormat.bundle,
     tracking_uri: Annotated[str | None, typer.Option("--tracking-uri", metavar="URI", help="--format mlflow: the MLflow tracking store, a database URI such as sqlite:///mlflow.db.")] = None,
     db: DbOption = None,
@@ -37,7 +38,7 @@ def export(
 
     The bundle holds the runs' records, configs, curves, every stored episode set (held-out,
     panel, cross-play, sensitivity) and artifact rows; with --with-checkpoints the checkpoint
-    files too. The same runs export to the same bytes.
+    files too. A name ending .gz writes it gzip-compressed. The same runs export to the same bytes.
     """
     if fmt is ExportFormat.mlflow:
         if tracking_uri is None:
@@ -49,8 +50,9 @@ def export(
     elif out is None:
         raise UsageError("say where the bundle goes: --out FILE (e.g. --out runs.bundle.db)"
                          if fmt is ExportFormat.bundle else "say where the event files go: --out DIR")
-    if with_checkpoints and fmt is not ExportFormat.bundle:
-        raise UsageError("--with-checkpoints is for bundles: drop it or --format")
+    if (with_checkpoints or no_series) and fmt is not ExportFormat.bundle:
+        flag = "--with-checkpoints" if with_checkpoints else "--no-series"
+        raise UsageError(f"{flag} is for bundles: drop it or --format")
     if not runs and experiment is None:
         raise UsageError("say which runs to export: RUN [RUN ...] or --experiment NAME")
     if runs and experiment is not None:
@@ -69,7 +71,8 @@ def export(
         else:
             render(rows, as_json=False, title=f"{fmt.value}: {out or tracking_uri}", whole=("run",))
         return
-    written = export_bundle(store, run_ids, out, with_checkpoints=with_checkpoints)
+    written = export_bundle(store, run_ids, out, with_checkpoints=with_checkpoints,
+                            keep_series=() if no_series else None)
     if as_json:
         print_json(written)
     else:

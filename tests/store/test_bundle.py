@@ -159,3 +159,65 @@ def test_export_needs_runs_and_a_file(cli, source, tmp_path):
         result = cli(*_at(source), "export", *args)
         assert result.exit_code == 2 and message in result.output, result.output
     assert not (tmp_path / "x.db").exists()
+
+
+def _series(db, run: str) -> dict[str, bool]:
+    """Per episode set of ``run``: whether its episodes carry per-step series."""
+    store = Store(db, create=False)
+    run_id = store.resolve_run(run)
+    return {name: bool(store.episodes(run_id, name)["sigma_pursuer"].notna().all())
+            for name in store.eval_sets(run_id)["eval_set"]}
+
+
+def test_a_gzip_bundle_imports_the_same_and_exports_the_same_bytes_twice(cli, source, tmp_path):
+    packed, plain = tmp_path / "moved.bundle.db.gz", tmp_path / "moved.bundle.db"
+    written = _bundle(cli, source, packed, "--experiment", "moved")
+    _bundle(cli, source, plain, "--experiment", "moved")
+    assert packed.read_bytes()[:2] == b"\x1f\x8b" and written["bytes"] < plain.stat().st_size / 2
+    again = tmp_path / "again.bundle.db.gz"
+    _bundle(cli, source, again, "--experiment", "moved")
+    assert again.read_bytes() == packed.read_bytes()  # no name or time in the gzip header
+    target = tmp_path / "target.db"
+    imported = cli.json(*_at(target), "import", packed)
+    assert sorted(r["name"] for r in imported) == ["first", "second"]
+    assert _views(cli, target, pages=False) == _views(cli, source, pages=False)
+
+
+def test_a_bundle_without_series_keeps_every_result_and_is_the_same_run(cli, source, tmp_path):
+    """--no-series: every episode's outcome and payoffs, no per-step series; importing it where the
+    full run is changes nothing (the fingerprint leaves the series out)."""
+    full, bare = tmp_path / "full.db", tmp_path / "bare.db"
+    _bundle(cli, source, full, "--experiment", "moved")
+    written = _bundle(cli, source, bare, "--experiment", "moved", "--no-series")
+    assert written["series_sets"] == [] and bare.stat().st_size < full.stat().st_size
+    assert any(_series(source, "first").values())
+    target = tmp_path / "target.db"
+    cli.json(*_at(target), "import", bare)
+    assert set(_series(target, "first")) == set(_series(source, "first")) and not any(_series(target, "first").values())
+    kept = ["seed", "outcome", "length", "queries", "query_steps", "pursuer_payoff", "evader_payoff"]
+    for run in ("first", "second"):
+        ours, theirs = (Store(db, create=False) for db in (target, source))
+        a, b = (s.episodes(s.resolve_run(run)) for s in (ours, theirs))
+        assert a[kept].astype(str).equals(b[kept].astype(str))
+    assert [r["imported"] for r in cli.json(*_at(target), "import", full)] == [False, False]
+
+
+def test_export_keeps_the_series_of_the_sets_asked(source, tmp_path):
+    from peecctl.core.store.bundle import export_bundle
+
+    store = Store(source, create=False)
+    first = store.resolve_run("first")
+    sets = list(store.eval_sets(first)["eval_set"])
+    assert len(sets) >= 2  # the held-out set and the panel's
+    written = export_bundle(store, [first], tmp_path / "one.db", keep_series=[(first, sets[0])])
+    assert written["series_sets"] == [[first, sets[0]]]
+    assert _series(tmp_path / "one.db", first) == {name: name == sets[0] for name in sets}
+
+
+def test_a_truncated_gzip_bundle_is_refused_in_one_line(cli, source, tmp_path):
+    bundle = tmp_path / "moved.bundle.db.gz"
+    _bundle(cli, source, bundle, "first")
+    bundle.write_bytes(bundle.read_bytes()[:200])
+    result = cli("--db", tmp_path / "target.db", "import", bundle)
+    assert result.exit_code == 2, result.output
+    assert "is damaged or truncated" in result.output and len(result.output.strip().splitlines()) == 1

@@ -7,6 +7,13 @@ table, ``bundle_files (path, sha256, data)``, holds the checkpoint files themsel
 bundle is one self-contained file. Any store file is also a bundle: ``peecctl import`` reads a
 whole ``runs.db`` (an older revision is migrated, on a copy, first).
 
+Two things make a bundle small enough to keep in git (``peecctl reproduce --export``): the
+per-step series of an episode (``sigma_pursuer``, ``sigma_evader`` and ``extra``: about 15 KB of
+the 16 KB an episode takes) can be left out, all of them or all but the sets that an analysis reads
+(``keep_series``); and a name ending ``.gz`` writes the file gzip-compressed (``peecctl import``
+reads both). The series are a level of detail, not a result: a run's fingerprint leaves them out,
+so a copy without them and one with them are the same run to ``peecctl import``.
+
 The same runs export to the same bytes: rows go in a fixed order (runs by id, each run's rows
 in the order its store wrote them), the ids of rows are renumbered in that order, and nothing
 of the export itself (time, host, path) is written; a bundle committed to git changes only
@@ -19,6 +26,7 @@ whose id is there with other content is refused, by name, and nothing is written
 
 from __future__ import annotations
 
+import gzip
 import hashlib
 import json
 import math
@@ -26,7 +34,7 @@ import os
 import shutil
 import sqlite3
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -50,6 +58,9 @@ FILES_TABLE = sa.Table(
 RUN_ROWS = (Param, Metric, Episode, Artifact)
 _ORDER = {Param: (Param.key,), Metric: (Metric.id,), Episode: (Episode.id,), Artifact: (Artifact.id,)}
 _SQLITE_MAGIC = b"SQLite format 3\x00"
+_GZIP_MAGIC = b"\x1f\x8b"
+#: The episode columns that hold per-step series (see the module docstring).
+SERIES_COLUMNS = ("sigma_pursuer", "sigma_evader", "extra")
 
 
 def _columns(model, *, drop_id: bool = True) -> list[sa.Column]:
@@ -86,7 +97,8 @@ def run_fingerprint(conn: Connection, run_id: str) -> str:
     """A sha256 of everything a bundle carries of one run, the same in every store that holds it."""
     record = _run_record(conn, run_id)
     record.pop("experiment_id")
-    content = {"run": record, **{m.__tablename__: [{k: v for k, v in row.items() if k != "run_id"}
+    left_out = {"run_id", *SERIES_COLUMNS}
+    content = {"run": record, **{m.__tablename__: [{k: v for k, v in row.items() if k not in left_out}
                                                  for row in _select_rows(conn, m, run_id)] for m in RUN_ROWS}}
     return hashlib.sha256(json.dumps(_plain(content), sort_keys=True).encode()).hexdigest()
 
@@ -94,9 +106,14 @@ def run_fingerprint(conn: Connection, run_id: str) -> str:
 # -- export ------------------------------------------------------------------------------------------
 
 
-def export_bundle(store, run_ids: Sequence[str], out: str | os.PathLike, *, with_checkpoints: bool = False) -> dict:
-    """Write the runs (ids) into a new bundle at ``out`` (replaced atomically if it exists);
-    returns what was written: ``file``, ``runs``, ``bytes``, ``checkpoints``."""
+def export_bundle(store, run_ids: Sequence[str], out: str | os.PathLike, *, with_checkpoints: bool = False,
+                  keep_series: Collection[tuple[str, str]] | None = None) -> dict:
+    """Write the runs (ids) into a new bundle at ``out`` (replaced atomically if it exists;
+    gzip-compressed when its name ends ``.gz``); returns what was written: ``file``, ``runs``,
+    ``bytes``, ``checkpoints``, ``series_sets`` (the episode sets written with their series).
+
+    ``keep_series``: the ``(run id, eval set)`` pairs whose episodes keep their per-step series
+    (:data:`SERIES_COLUMNS`); every other episode is written without them. None keeps them all."""
     out = Path(out).expanduser().absolute()
     if out.is_dir():
         raise UsageError(f"--out {out} is a folder; give a file name such as {out / 'runs.bundle.db'}")
@@ -113,6 +130,8 @@ def export_bundle(store, run_ids: Sequence[str], out: str | os.PathLike, *, with
             raise UsageError(f"run {r['id']} ({r['name']}) is RUNNING: export it once it has ended "
                              f"(or `peecctl runs reap` a run whose process is gone)")
         rows = {m: [row for run_id in ids for row in _select_rows(source, m, run_id)] for m in RUN_ROWS}
+        if keep_series is not None:
+            _drop_series(rows[Episode], set(keep_series))
         experiments = sorted({r["experiment"] for r in records})
         created = dict(source.execute(sa.select(Experiment.name, Experiment.created_at)
                                       .where(Experiment.name.in_(experiments))).all())
@@ -156,11 +175,32 @@ def export_bundle(store, run_ids: Sequence[str], out: str | os.PathLike, *, with
             connection.execute("PRAGMA journal_mode = DELETE")
             connection.execute("VACUUM")
         connection.close()
-        os.replace(tmp, out)
+        if out.name.endswith(".gz"):
+            packed = Path(f"{tmp}.gz")
+            _gzip(tmp, packed)
+            os.replace(packed, out)
+        else:
+            os.replace(tmp, out)
     finally:
-        for leftover in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm")):
+        for leftover in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm"), Path(f"{tmp}.gz")):
             leftover.unlink(missing_ok=True)
-    return {"file": str(out), "runs": ids, "bytes": out.stat().st_size, "checkpoints": len(files)}
+    series = sorted({(r["run_id"], r["eval_set"]) for r in rows[Episode] if r["sigma_pursuer"] is not None
+                     or r["sigma_evader"] is not None or r["extra"] is not None})
+    return {"file": str(out), "runs": ids, "bytes": out.stat().st_size, "checkpoints": len(files),
+            "series_sets": [list(pair) for pair in series]}
+
+
+def _drop_series(episodes: list[dict], keep: set[tuple[str, str]]) -> None:
+    for row in episodes:
+        if (row["run_id"], row["eval_set"]) not in keep:
+            row.update(dict.fromkeys(SERIES_COLUMNS))
+
+
+def _gzip(source: Path, target: Path) -> None:
+    """``source`` gzip-compressed into ``target``, with no name or time in the header (the same bytes each time)."""
+    with source.open("rb") as raw, target.open("wb") as handle, \
+            gzip.GzipFile(filename="", mode="wb", fileobj=handle, compresslevel=9, mtime=0) as packed:
+        shutil.copyfileobj(raw, packed, length=1 << 20)
 
 
 def _read_verified(file: Path, sha256: str, run_id: str) -> bytes:
@@ -182,11 +222,21 @@ def _open_bundle(path: Path, workdir: Path) -> sa.Engine:
     """A copy of the bundle in ``workdir``, checked and migrated to this peecctl's schema."""
     if not path.is_file():
         raise UsageError(f"no bundle at {path}: give the file `peecctl export --out` wrote")
-    with path.open("rb") as handle:
-        if handle.read(16) != _SQLITE_MAGIC:
-            raise UsageError(f"{path} is not a peecctl bundle (not a SQLite file)")
     copy = workdir / "bundle.db"
-    shutil.copyfile(path, copy)
+    with path.open("rb") as handle:
+        head = handle.read(16)
+    if head.startswith(_GZIP_MAGIC):
+        try:
+            with gzip.open(path, "rb") as packed, copy.open("wb") as plain:
+                shutil.copyfileobj(packed, plain, length=1 << 20)
+        except (OSError, EOFError, gzip.BadGzipFile) as exc:
+            raise UsageError(f"{path} is damaged or truncated ({exc}); export it again") from None
+        with copy.open("rb") as handle:
+            head = handle.read(16)
+    else:
+        shutil.copyfile(path, copy)
+    if head != _SQLITE_MAGIC:
+        raise UsageError(f"{path} is not a peecctl bundle (not a SQLite file)")
     try:
         with sqlite3.connect(copy) as connection:
             verdict = connection.execute("PRAGMA integrity_check").fetchone()[0]
