@@ -82,21 +82,29 @@ def export(
 
 def import_(
     ctx: typer.Context,
-    bundle: Annotated[Path, typer.Argument(metavar="FILE", help="A bundle written by `peecctl export` (or any runs.db).")],
+    bundles: Annotated[list[Path], typer.Argument(metavar="FILE...", help="Bundles written by `peecctl export` (or any runs.db), .gz ones too.")],
     db: DbOption = None,
     as_json: JsonFlag = False,
 ) -> None:
-    """Merge a bundle's runs into the store, in one transaction.
+    """Merge bundles' runs into the store, each bundle in one transaction, in the order given.
 
     Run ids are kept. A run already there with the same content is left as it is, so importing
     a bundle twice changes nothing; a run whose id is there with other content is refused, and
-    nothing is written. A bundle of an older schema is migrated (on a copy) first.
+    nothing of that bundle is written (the bundles before it stay imported). A bundle of an
+    older schema is migrated (on a copy) first.
     """
+    missing = [str(b) for b in bundles if not b.is_file()]
+    if missing:
+        raise UsageError(f"no bundle at {', '.join(missing)}: nothing imported; give the files `peecctl export --out` wrote")
     store = open_store(ctx, db, create=True)
-    rows = import_bundle(store, bundle)
+    rows = []
+    for bundle in bundles:
+        these = import_bundle(store, bundle)
+        rows.extend(these)
+        if not as_json:
+            render(these, as_json=False, title=f"{bundle} into {display_url(store.url)}", whole=("id",))
     if as_json:
         print_json(rows)
         return
-    render(rows, as_json=False, title=f"{bundle} into {display_url(store.url)}", whole=("id",))
     new = sum(r["imported"] for r in rows)
     typer.echo(f"imported {new} run(s); {len(rows) - new} already there, the same", err=True)

@@ -221,3 +221,19 @@ def test_a_truncated_gzip_bundle_is_refused_in_one_line(cli, source, tmp_path):
     result = cli("--db", tmp_path / "target.db", "import", bundle)
     assert result.exit_code == 2, result.output
     assert "is damaged or truncated" in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def test_several_bundles_import_in_one_command_and_a_missing_one_stops_before_any(cli, source, tmp_path, db):
+    _bundle(cli, source, tmp_path / "first.db.gz", "first")
+    _bundle(cli, source, tmp_path / "second.db", "second")
+    result = cli(*_at(db), "import", tmp_path / "first.db.gz", tmp_path / "absent.db")
+    assert result.exit_code == 2, result.output
+    assert "no bundle at" in result.output and "absent.db" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    if isinstance(db, Path):  # the first was not imported either: not even the store was made
+        assert not db.exists()
+    else:
+        assert cli.json(*_at(db), "runs", "list") == []
+    imported = cli.json(*_at(db), "import", tmp_path / "first.db.gz", tmp_path / "second.db")
+    assert [(r["name"], r["imported"]) for r in imported] == [("first", True), ("second", True)]
+    assert sorted(r["name"] for r in cli.json(*_at(db), "runs", "list")) == ["first", "second"]
