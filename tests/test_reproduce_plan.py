@@ -249,3 +249,7 @@ def test_an_unmeasured_cpu_kind_leaves_the_total_out_and_counts_it():
     jobs, analyses, totals = estimate_plan(p, None, "avx512-bf16", shadow)
     assert totals["unknown"] == 0 and totals["seconds"] == pytest.approx(
         sum(j["seconds"] for j in jobs) + analyses[0]["seconds"])
+    assert totals["wall_seconds"] == totals["seconds"]  # one worker: one job after another
+    _, _, two = estimate_plan(p, None, "avx512-bf16", shadow, workers=2)
+    assert two["seconds"] == totals["seconds"] and two["wall_seconds"] == pytest.approx(
+        sum(j["seconds"] for j in jobs) / 2 + analyses[0]["seconds"])  # the analyses run one at a time

@@ -10,6 +10,7 @@ skips the finished ones), then every analysis part, each reusing what the store 
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -84,7 +85,7 @@ def reproduce(
                              experiment=experiment, table1_rows=parse_rows(rows, base))
     if dry_run:
         store = _existing_store(ctx, db)
-        _print_plan(plan, store, as_json)
+        _print_plan(plan, store, as_json, workers or os.cpu_count() or 1)
         return
     _run(ctx, plan, executor=executor, workers=workers, address=address, resume=resume, device=device, db=db,
          as_json=as_json, exploit_base=budget_config(EXPLOIT_PROFILE, set_)({"name": SHADOW}), out=out,
@@ -115,14 +116,14 @@ def _hours(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
 
-def _print_plan(plan, store, as_json: bool) -> None:
+def _print_plan(plan, store, as_json: bool, workers: int = 1) -> None:
     # lazy: the command's library loads when it runs, not when the CLI starts
     from peecctl.core.experiments.rates import estimate_plan
     from peecctl.core.experiments.reproduce import EXPLOIT_PROFILE, SHADOW
     from peecctl.core.foundation.machine import cpu_kind
 
     response = budget_config(EXPLOIT_PROFILE)({"name": SHADOW})
-    jobs, analyses, totals = estimate_plan(plan, store, cpu_kind(), response)
+    jobs, analyses, totals = estimate_plan(plan, store, cpu_kind(), response, workers)
     if as_json:
         print_json({"budget": plan.budget, "seeds": list(plan.seeds), "parts": list(plan.parts),
                     "added": {k: list(v) for k, v in plan.added.items()}, "experiment": plan.experiment,
@@ -140,7 +141,8 @@ def _print_plan(plan, store, as_json: bool) -> None:
         typer.echo(f"note: {note}")
     machine = totals["machine"] or "no measured rates for this kind"
     typer.echo(f"{totals['jobs']} training jobs ({totals['jobs_finished']} finished), {len(analyses)} analyses: about "
-               f"{_hours(totals['seconds'])} of this machine ({totals['cpu_kind']}: {machine})"
+               f"{_hours(totals['seconds'])} of this machine ({totals['cpu_kind']}: {machine}), about "
+               f"{_hours(totals['wall_seconds'])} of wall time with --workers {workers}"
                + (f"; {totals['unknown']} part(s) of unknown cost not counted" if totals["unknown"] else ""))
 
 

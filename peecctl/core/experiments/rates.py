@@ -94,11 +94,14 @@ class Rates:
         return Estimate(float(rate) * episodes / 1000.0, f"measured on {self.kind}")
 
 
-def estimate_plan(plan, store, kind: str, response_config) -> tuple[list[dict], list[dict], dict]:
+def estimate_plan(plan, store, kind: str, response_config, workers: int = 1) -> tuple[list[dict], list[dict], dict]:
     """(job rows, analysis rows, totals) of a reproduction plan with their estimated seconds on a
     machine of ``kind``; ``store`` (or None) gives its FINISHED jobs and their measured seconds;
     ``response_config``: the config of exploit's best responses (priced as SHADOW's job of the
-    exploit budget). The total leaves unknown estimates out (``totals["unknown"]`` counts them)."""
+    exploit budget). The total leaves unknown estimates out (``totals["unknown"]`` counts them).
+    ``totals["wall_seconds"]``: the training jobs shared among ``workers`` and the analyses one
+    after another (as `reproduce` runs them); a job's rate is its wall seconds with as many jobs
+    beside it as its measurement says."""
     finished = finished_runs(store, plan) if store is not None else {}
     measured = store_seconds(store, plan.experiment) if store is not None else {}
     rates = Rates(kind, plan.budget, measured)
@@ -120,8 +123,11 @@ def estimate_plan(plan, store, kind: str, response_config) -> tuple[list[dict], 
         analyses.append({"part": step.part, "what": step.text, "held_out_episodes": step.held_out_episodes,
                          "best_responses": step.best_responses, "seconds": seconds, "source": source})
     parts = [row["seconds"] for row in (*jobs, *analyses)]
+    training = math.fsum(j["seconds"] for j in jobs if math.isfinite(j["seconds"]))
+    analysing = math.fsum(a["seconds"] for a in analyses if math.isfinite(a["seconds"]))
     totals = {"cpu_kind": kind, "machine": rates.machine, "jobs": len(jobs),
               "jobs_finished": sum(j["status"] == "FINISHED" for j in jobs),
-              "seconds": math.fsum(s for s in parts if math.isfinite(s)),
+              "seconds": training + analysing, "workers": workers,
+              "wall_seconds": training / max(1, workers) + analysing,
               "unknown": sum(not math.isfinite(s) for s in parts)}
     return jobs, analyses, totals
