@@ -230,10 +230,12 @@ def test_several_bundles_import_in_one_command_and_a_missing_one_stops_before_an
     assert result.exit_code == 2, result.output
     assert "no bundle at" in result.output and "absent.db" in result.output
     assert len(result.output.strip().splitlines()) == 1
-    if isinstance(db, Path):  # the first was not imported either: not even the store was made
+    # the first was not imported either: not even the store's tables were made
+    if isinstance(db, Path):
         assert not db.exists()
     else:
-        assert cli.json(*_at(db), "runs", "list") == []
+        listed = cli(*_at(db), "runs", "list")
+        assert listed.exit_code != 0 and "has no peecctl tables yet" in listed.output
     imported = cli.json(*_at(db), "import", tmp_path / "first.db.gz", tmp_path / "second.db")
     assert [(r["name"], r["imported"]) for r in imported] == [("first", True), ("second", True)]
     assert sorted(r["name"] for r in cli.json(*_at(db), "runs", "list")) == ["first", "second"]
