@@ -10,7 +10,6 @@ skips the finished ones), then every analysis part, each reusing what the store 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Annotated
 
@@ -60,7 +59,7 @@ def reproduce(
     sweep in the experiment reproduce-BUDGET; a configuration two parts share trains once.
     """
     # lazy: the command's library loads when it runs, not when the CLI starts
-    from peecctl.core.experiments.executors import check_executor, parse_seeds
+    from peecctl.core.experiments.executors import check_executor, local_workers, parse_seeds
     from peecctl.core.experiments.reproduce import (
         EXPLOIT_PROFILE,
         MIN_SEEDS,
@@ -85,7 +84,7 @@ def reproduce(
                              experiment=experiment, table1_rows=parse_rows(rows, base))
     if dry_run:
         store = _existing_store(ctx, db)
-        _print_plan(plan, store, as_json, workers or os.cpu_count() or 1)
+        _print_plan(plan, store, as_json, local_workers(workers))
         return
     _run(ctx, plan, executor=executor, workers=workers, address=address, resume=resume, device=device, db=db,
          as_json=as_json, exploit_base=budget_config(EXPLOIT_PROFILE, set_)({"name": SHADOW}), out=out,
@@ -116,7 +115,7 @@ def _hours(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
 
-def _print_plan(plan, store, as_json: bool, workers: int = 1) -> None:
+def _print_plan(plan, store, as_json: bool, workers: int) -> None:
     # lazy: the command's library loads when it runs, not when the CLI starts
     from peecctl.core.experiments.rates import estimate_plan
     from peecctl.core.experiments.reproduce import EXPLOIT_PROFILE, SHADOW

@@ -413,8 +413,7 @@ class LocalExecutor(Executor):
 
     def __init__(self, workers: int | None = None, threads: int | None = None):
 
-        cores = os.cpu_count() or 1
-        workers = cores if workers is None else int(workers)
+        workers = local_workers(workers)
         if workers < 1:
             raise UsageError("--workers must be at least 1")
         self.slots = self.workers = workers
@@ -560,6 +559,11 @@ def check_executor(kind: str, *, workers: int | None = None, address: str | None
 
         if importlib.util.find_spec("ray") is None:
             _import_ray()
+
+
+def local_workers(workers: int | None) -> int:
+    """The processes a local executor runs: ``workers``, or one per core of the machine."""
+    return (os.cpu_count() or 1) if workers is None else int(workers)
 
 
 def make_executor(kind: str, *, workers: int | None = None, address: str | None = None) -> Executor:
