@@ -229,6 +229,9 @@ def test_the_exported_bundles_carry_the_results_to_a_new_store(exploited, tmp_pa
     series = {b["file"].rsplit("/", 1)[-1]: b["series_sets"] for b in out["bundles"]}
     assert series == {f"exploit-{run_id}.bundle.db.gz": [],
                       "reproduce-quick-seed0.bundle.db.gz": [[run_id, f"heldout-n{EVAL}-s20240601"]]}
+    # the query lists on every set but the cross-play and panel ones (the pool's, the panel's)
+    queries = [name for b in out["bundles"] for _, name in b["query_sets"]]
+    assert queries and all(name.startswith("heldout-") for name in queries)
     fresh = tmp_path / "fresh.db"
     for bundle in out["bundles"]:
         assert cli("--db", fresh, "import", bundle["file"]).exit_code == 0

@@ -214,14 +214,27 @@ def export_bundles(store, plan, folder: Path, uncertainty=None) -> list[dict]:
     runs = store.runs(experiment=plan.experiment, status="FINISHED")
     keep, shadow = series_sets(store, plan, runs, uncertainty or {})
     written = [export_bundle(store, list(group["id"]), folder / f"{plan.experiment}-seed{seed}.bundle.db.gz",
-                             keep_series=keep)
+                             keep_series=keep, keep_queries=query_sets(store, group["id"]))
                for seed, group in runs.groupby("seed", sort=True)]
     for name in map(exploit_experiment, shadow):
         responses = store.runs(experiment=name, status="FINISHED")
         if len(responses):
             written.append(export_bundle(store, list(responses["id"]), folder / f"{name}.bundle.db.gz",
-                                         keep_series=()))
+                                         keep_series=(), keep_queries=query_sets(store, responses["id"])))
     return written
+
+
+def query_sets(store, run_ids) -> set[tuple[str, str]]:
+    """The (run, episode set) pairs whose query lists a bundle keeps: every set but the cross-play and
+    panel ones, whose analyses read no C_gap or D_comm (most of a quick seed's bundle)."""
+    # lazy: the command's library loads when it runs, not when the CLI starts
+    from peecctl.core.experiments.evalsets import EvalSetId
+
+    def kept(name: str) -> bool:
+        parsed = EvalSetId.read(name)
+        return parsed is None or parsed.kind not in ("crossplay", "panel")
+
+    return {(run_id, name) for run_id in run_ids for name in store.eval_sets(run_id)["eval_set"] if kept(name)}
 
 
 def series_sets(store, plan, runs, uncertainty) -> tuple[set[tuple[str, str]], list[str]]:

@@ -214,6 +214,39 @@ def test_export_keeps_the_series_of_the_sets_asked(source, tmp_path):
     assert _series(tmp_path / "one.db", first) == {name: name == sets[0] for name in sets}
 
 
+def test_export_keeps_the_query_lists_of_held_out_sets_only_and_the_panel_metrics_stay(cli, source, tmp_path):
+    """reproduce's bundles: the panel's and cross-play's episodes lose their query lists (C_gap and
+    D_comm become undefined there, nothing else changes) and the run is still the same run."""
+    from peecctl.commands.reproduce import query_sets
+    from peecctl.core.analysis.metrics import compute_metrics
+    from peecctl.core.store.bundle import export_bundle
+
+    store = Store(source, create=False)
+    first = store.resolve_run("first")
+    sets = list(store.eval_sets(first)["eval_set"])
+    kept = query_sets(store, [first])
+    assert {name.split("-")[0] for _, name in kept} == {"heldout"} and len(kept) < len(sets)
+    thin = tmp_path / "thin.db"
+    written = export_bundle(store, [first], thin, keep_queries=kept)
+    assert sorted(map(tuple, written["query_sets"])) == sorted(kept)
+    target = tmp_path / "target.db"
+    cli.json(*_at(target), "import", thin)
+    ours = Store(target, create=False)
+    for name in sets:
+        a, b = ours.episodes(first, name), store.episodes(first, name)
+        listed = a[["query_steps", "query_distances"]].notna().all(axis=None)
+        assert listed == name.startswith("heldout-"), name
+        assert listed or not a[["query_steps", "query_distances"]].notna().any(axis=None)
+        mine, theirs = compute_metrics(a), compute_metrics(b)
+        for metric in ("P_win", "P_shot", "P_timeout", "C_ratio", "S_P"):
+            assert mine[metric].value == theirs[metric].value, (name, metric)
+        if not listed:
+            assert not mine["D_comm"].defined and "not recorded" in mine["D_comm"].reason
+    full = tmp_path / "full.db"
+    _bundle(cli, source, full, "first")
+    assert [r["imported"] for r in cli.json(*_at(target), "import", full)] == [False]
+
+
 def test_a_truncated_gzip_bundle_is_refused_in_one_line(cli, source, tmp_path):
     bundle = tmp_path / "moved.bundle.db.gz"
     _bundle(cli, source, bundle, "first")

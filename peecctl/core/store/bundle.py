@@ -10,9 +10,11 @@ whole ``runs.db`` (an older revision is migrated, on a copy, first).
 Two things make a bundle small enough to keep in git (``peecctl reproduce --export``): the
 per-step series of an episode (``sigma_pursuer``, ``sigma_evader`` and ``extra``: about 15 KB of
 the 16 KB an episode takes) can be left out, all of them or all but the sets that an analysis reads
-(``keep_series``); and a name ending ``.gz`` writes the file gzip-compressed (``peecctl import``
-reads both). The series are a level of detail, not a result: a run's fingerprint leaves them out,
-so a copy without them and one with them are the same run to ``peecctl import``.
+(``keep_series``); so can each query's step and distance (``query_steps``, ``query_distances``: the
+inputs of C_gap and D_comm alone; ``keep_queries``); and a name ending ``.gz`` writes the file
+gzip-compressed (``peecctl import`` reads both). The series and the query lists are a level of
+detail, not a result: a run's fingerprint leaves them out, so a copy without them and one with them
+are the same run to ``peecctl import``.
 
 The same runs export to the same bytes: rows go in a fixed order (runs by id, each run's rows
 in the order its store wrote them), the ids of rows are renumbered in that order, and nothing
@@ -61,6 +63,8 @@ _SQLITE_MAGIC = b"SQLite format 3\x00"
 _GZIP_MAGIC = b"\x1f\x8b"
 #: The episode columns that hold per-step series (see the module docstring).
 SERIES_COLUMNS = ("sigma_pursuer", "sigma_evader", "extra")
+#: The episode columns that list each query's step and distance: what C_gap and D_comm read, nothing else.
+QUERY_COLUMNS = ("query_steps", "query_distances")
 
 
 def _columns(model, *, drop_id: bool = True) -> list[sa.Column]:
@@ -97,7 +101,7 @@ def run_fingerprint(conn: Connection, run_id: str) -> str:
     """A sha256 of everything a bundle carries of one run, the same in every store that holds it."""
     record = _run_record(conn, run_id)
     record.pop("experiment_id")
-    left_out = {"run_id", *SERIES_COLUMNS}
+    left_out = {"run_id", *SERIES_COLUMNS, *QUERY_COLUMNS}
     content = {"run": record, **{m.__tablename__: [{k: v for k, v in row.items() if k not in left_out}
                                                  for row in _select_rows(conn, m, run_id)] for m in RUN_ROWS}}
     return hashlib.sha256(json.dumps(_plain(content), sort_keys=True).encode()).hexdigest()
@@ -107,13 +111,16 @@ def run_fingerprint(conn: Connection, run_id: str) -> str:
 
 
 def export_bundle(store, run_ids: Sequence[str], out: str | os.PathLike, *, with_checkpoints: bool = False,
-                  keep_series: Collection[tuple[str, str]] | None = None) -> dict:
+                  keep_series: Collection[tuple[str, str]] | None = None,
+                  keep_queries: Collection[tuple[str, str]] | None = None) -> dict:
     """Write the runs (ids) into a new bundle at ``out`` (replaced atomically if it exists;
     gzip-compressed when its name ends ``.gz``); returns what was written: ``file``, ``runs``,
     ``bytes``, ``checkpoints``, ``series_sets`` (the episode sets written with their series).
 
     ``keep_series``: the ``(run id, eval set)`` pairs whose episodes keep their per-step series
-    (:data:`SERIES_COLUMNS`); every other episode is written without them. None keeps them all."""
+    (:data:`SERIES_COLUMNS`); every other episode is written without them. None keeps them all.
+    ``keep_queries``: the same for the query lists (:data:`QUERY_COLUMNS`); a set without them has
+    no C_gap or D_comm, every other metric as before."""
     out = Path(out).expanduser().absolute()
     if out.is_dir():
         raise UsageError(f"--out {out} is a folder; give a file name such as {out / 'runs.bundle.db'}")
@@ -130,8 +137,9 @@ def export_bundle(store, run_ids: Sequence[str], out: str | os.PathLike, *, with
             raise UsageError(f"run {r['id']} ({r['name']}) is RUNNING: export it once it has ended "
                              f"(or `peecctl runs reap` a run whose process is gone)")
         rows = {m: [row for run_id in ids for row in _select_rows(source, m, run_id)] for m in RUN_ROWS}
-        if keep_series is not None:
-            _drop_series(rows[Episode], set(keep_series))
+        for columns, keep in ((SERIES_COLUMNS, keep_series), (QUERY_COLUMNS, keep_queries)):
+            if keep is not None:
+                _drop(rows[Episode], columns, set(keep))
         experiments = sorted({r["experiment"] for r in records})
         created = dict(source.execute(sa.select(Experiment.name, Experiment.created_at)
                                       .where(Experiment.name.in_(experiments))).all())
@@ -186,14 +194,16 @@ def export_bundle(store, run_ids: Sequence[str], out: str | os.PathLike, *, with
             leftover.unlink(missing_ok=True)
     series = sorted({(r["run_id"], r["eval_set"]) for r in rows[Episode] if r["sigma_pursuer"] is not None
                      or r["sigma_evader"] is not None or r["extra"] is not None})
+    queries = sorted({(r["run_id"], r["eval_set"]) for r in rows[Episode] if r["query_steps"] is not None
+                      or r["query_distances"] is not None})
     return {"file": str(out), "runs": ids, "bytes": out.stat().st_size, "checkpoints": len(files),
-            "series_sets": [list(pair) for pair in series]}
+            "series_sets": [list(pair) for pair in series], "query_sets": [list(pair) for pair in queries]}
 
 
-def _drop_series(episodes: list[dict], keep: set[tuple[str, str]]) -> None:
+def _drop(episodes: list[dict], columns: Sequence[str], keep: set[tuple[str, str]]) -> None:
     for row in episodes:
         if (row["run_id"], row["eval_set"]) not in keep:
-            row.update(dict.fromkeys(SERIES_COLUMNS))
+            row.update(dict.fromkeys(columns))
 
 
 def _gzip(source: Path, target: Path) -> None:
