@@ -18,6 +18,7 @@ from peecctl.core.experiments.panel import Cell, Panel, analyze_panel, panel_ent
 from peecctl.core.experiments.runs import StoredRun
 from peecctl.core.foundation.config import PEECConfig, from_dict
 from peecctl.core.foundation.serialization import unpack
+from peecctl.core.report.panel_page import panel_json
 from peecctl.core.store import Store
 from peecctl.core.store.checkpoints import load_checkpoint
 from tests.conftest import TINY_SET, invoke_cli
@@ -210,6 +211,11 @@ def test_the_verdict_names_the_strongest_reference_beaten_and_the_first_not_beat
     by_opponent = {(v.role, v.opponent): v for v in result.by_opponent}
     assert by_opponent[("pursuer", "flee")].beats["reference"] == "scripted k=10"
     assert set(result.comparisons["opponent"]) >= {"all", "flee", "random steering", "learned"}
+    # what a report reads stays once the records are let go (a reproduction holds 90 panels)
+    shown = panel_json(result)
+    result.panel.release_records()
+    assert all(len(c.records) == 0 for c in result.panel.cells) and len(result.panel.cells) == len(cells)
+    assert panel_json(result) == shown
 
 
 def test_the_report_shows_the_stored_panel_and_says_how_to_make_one(cli, store_copy, tmp_path):

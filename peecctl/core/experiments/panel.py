@@ -221,6 +221,13 @@ class Panel:
     def cell(self, row: int, column: int) -> Cell:
         return next(c for c in self.cells if c.row == row and c.column == column)
 
+    def release_records(self) -> None:
+        """Let go of every cell's records, keeping which cells there are and where they are stored: for
+        a caller that holds many analysed panels (a reproduction's 90 runs, about 10,000 episodes each
+        with their per-step series, took 22 GB)."""
+        for cell in self.cells:
+            cell.records = cell.records.iloc[:0]
+
 
 def collect_panel(store, runs: Sequence[StoredRun], *, ks: Sequence[int] = REFERENCE_KS, episodes: int,
                   eval_seed: int, checkpoint: str = "latest", force: bool = False, device: str = "cpu",

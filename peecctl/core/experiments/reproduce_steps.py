@@ -83,12 +83,14 @@ def _jobs_of(plan: Plan, configurations: Sequence[str], finished: Mapping[str, s
 def run_panel(store, plan: Plan, finished: Mapping[str, str], *, device: str = "cpu", prepare=None,
               announce: Announce = None) -> list[PanelResult]:
     """``peecctl panel RUN`` of every FINISHED run of the plan, one run at a time: its players against
-    the reference players and each other (no cross-play between runs), cells stored and reused."""
+    the reference players and each other (no cross-play between runs), cells stored and reused; each
+    result without its records (the report reads the analysis)."""
     results = []
     for info in _runs(store, [finished[p.job.name] for p in plan.jobs if p.job.name in finished]):
         played = collect_panel(store, [info], episodes=plan.eval_episodes, eval_seed=info.config.evaluation.seed,
                                device=device, prepare=prepare, announce=announce)
         results.append(analyze_panel(played))
+        played.release_records()
     return results
 
 
