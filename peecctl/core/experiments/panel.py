@@ -226,7 +226,7 @@ class Panel:
         a caller that holds many analysed panels (a reproduction's 90 runs, about 10,000 episodes each
         with their per-step series, took 22 GB)."""
         for cell in self.cells:
-            cell.records = cell.records.iloc[:0]
+            cell.records = cell.records.iloc[:0].copy()  # a copy: a slice would keep the rows alive
 
 
 def collect_panel(store, runs: Sequence[StoredRun], *, ks: Sequence[int] = REFERENCE_KS, episodes: int,
