@@ -116,8 +116,16 @@ def test_a_falling_trend_on_every_seed_reproduces_through_the_pooled_regression(
     assert e.seed_p == pytest.approx(0.25)  # 3 slopes of one sign: the least a signed-rank test gives
     assert e.pooled_effect < 0 and e.pooled_p < 1e-6
     assert judge(e)[0][0] == REPRODUCED
+    assert e.probability_of_improvement == 1.0  # every seed's slope falls
     # the claim that it rises is refuted by the same numbers
-    assert judge(trend("rises", slopes, np.concatenate(x_all), np.concatenate(y_all), HIGHER))[0][0] == REFUTED
+    rises = trend("rises", slopes, np.concatenate(x_all), np.concatenate(y_all), HIGHER)
+    assert judge(rises)[0][0] == REFUTED and rises.probability_of_improvement == 0.0
+
+
+def test_a_trends_probability_of_improvement_is_the_share_of_seeds_going_its_way():
+    # slopes in metres per step, larger than 1: the share of seeds, not 0.5 + the median slope
+    e = trend("rises", [1.5, 2.5, -0.5, 0.0], [1.0, 2.0, 3.0], [1.0, 2.0, 4.0], HIGHER)
+    assert e.probability_of_improvement == pytest.approx((1 + 1 + 0 + 0.5) / 4)
 
 
 def test_a_flat_trend_has_no_seed_test_and_is_inconclusive():

@@ -56,6 +56,7 @@ class Evidence:
         seed_signs: each seed's own direction (+1, -1 or 0): the sign of A - B of the same seed
             (two groups), of its slope (a trend); empty when the seeds are not paired.
         seed_p_fdr, pooled_p_fdr: set by :func:`decide`.
+        is_trend: a trend's evidence (:func:`trend`), not two groups'.
     """
 
     claim: str
@@ -67,10 +68,16 @@ class Evidence:
     seed_signs: tuple[int, ...] = ()
     seed_p_fdr: float = math.nan
     pooled_p_fdr: float = math.nan
+    is_trend: bool = False
 
     @property
     def probability_of_improvement(self) -> float:
-        """Over seeds, in the claim's direction: P(the claim holds for a random pair of seeds)."""
+        """Over seeds, in the claim's direction: P(the claim holds for a random pair of seeds) (two
+        groups), or for a random seed (a trend: its slope's sign, a flat slope counting half)."""
+        if self.is_trend:
+            if not self.seed_signs:
+                return math.nan
+            return float(np.mean([1.0 if s == self.expected else 0.5 if s == 0 else 0.0 for s in self.seed_signs]))
         return 0.5 + self.expected * self.seed_effect
 
 
@@ -119,7 +126,7 @@ def trend(claim: str, seed_slopes: Sequence[float], pooled_x: Sequence[float], p
         p = float(scipy.stats.wilcoxon(slopes, alternative="two-sided").pvalue)
     fit = ols(pooled_x, pooled_y)
     return Evidence(claim, expected, float(np.median(slopes)) if len(slopes) else math.nan, p, fit.slope, fit.p_value,
-                    tuple(_sign(s) for s in slopes))
+                    tuple(_sign(s) for s in slopes), is_trend=True)
 
 
 def decide(family: Sequence[Evidence]) -> list[Evidence]:
