@@ -259,3 +259,25 @@ def test_the_report_scores_every_pursuer_against_the_common_pool_of_evaders(cli,
         assert row["pool"] == pytest.approx(wins[i][:4].mean())  # every evader plays the same episodes
     text = out.read_text()
     assert "## Table 1 against a common pool of evaders" in text and "Kendall's tau —" in text
+
+
+def test_reference_cells_play_each_pair_once_per_game_rewards_and_seeds(monkeypatch):
+    from peecctl.core.experiments import panel as panel_module
+
+    real, calls = panel_module.play_with_reference, []
+
+    def counted(config, state, pursuer, evader, **kwargs):
+        calls.append((pursuer, evader))
+        return real(config, state, pursuer, evader, **kwargs)
+
+    monkeypatch.setattr(panel_module, "play_with_reference", counted)
+    config, seeds = PEECConfig(), evaluation_seeds(SEED, 3)
+    cells = panel_module.ReferenceCells()
+    first = cells.records(config, "scripted-k40", "flee", seeds)
+    assert cells.records(from_dict({}), "scripted-k40", "flee", seeds) is first  # an equal config: reused
+    assert len(calls) == 1
+    pd.testing.assert_frame_equal(first, real(config, None, "scripted-k40", "flee", seeds=seeds))
+    cells.records(config, "scripted-k0", "flee", seeds)
+    cells.records(config, "scripted-k40", "flee", evaluation_seeds(SEED + 1, 3))
+    cells.records(from_dict({"rewards": {"shot": 7.0}}), "scripted-k40", "flee", seeds)
+    assert len(calls) == 4

@@ -31,7 +31,8 @@ against another run's evader is cross-play's set (``crossplay-...+evader=RUN``);
 pursuer against a reference evader is ``panel-n500-s20240601+evader=flee`` under the
 pursuer's run, a reference pursuer against a learned evader ``panel-...+pursuer=scripted-k40``
 under the evader's run (each ``+checkpoint=N`` unless ``latest``). Reference against reference
-needs no network and takes well under a second: it is played on every call, not stored.
+needs no network and is not stored: it is played once per :class:`ReferenceCells` (a caller that
+makes many panels, as a reproduction's one per run, passes one to every call).
 """
 
 from __future__ import annotations
@@ -193,6 +194,21 @@ def play_with_reference(config: PEECConfig, policy_state: dict | None, pursuer: 
     return play_held_out(config, seeds, pursuer_player, evader_player, device)
 
 
+class ReferenceCells:
+    """Reference-against-reference records, played once per game, rewards, pair and seeds: they
+    depend on nothing else (no network), so panels of many runs share them."""
+
+    def __init__(self) -> None:
+        self._records: dict[tuple, pd.DataFrame] = {}
+
+    def records(self, config: PEECConfig, pursuer: str, evader: str, seeds: np.ndarray,
+                device: str = "cpu") -> pd.DataFrame:
+        key = (repr(config.game), repr(config.rewards), pursuer, evader, np.asarray(seeds).tobytes())
+        if key not in self._records:
+            self._records[key] = play_with_reference(config, None, pursuer, evader, seeds=seeds, device=device)
+        return self._records[key]
+
+
 @dataclass
 class Cell:
     """One (pursuer, evader) pair: its records, and where they are stored."""
@@ -233,9 +249,11 @@ def collect_panel(store, runs: Sequence[StoredRun], *, ks: Sequence[int] = REFER
                   eval_seed: int, checkpoint: str = "latest", force: bool = False, device: str = "cpu",
                   prepare: Callable[[PEECConfig], None] | None = None,
                   announce: Callable[[str], None] | None = None,
-                  only: Callable[[Entrant, Entrant], bool] | None = None) -> Panel:
+                  only: Callable[[Entrant, Entrant], bool] | None = None,
+                  references: ReferenceCells | None = None) -> Panel:
     """Every cell's records (``only(pursuer, evader)``: the cells it accepts): read from the store when
-    stored (unless ``force``), else played and stored under the learned player's run. The run's own pair is played by
+    stored (unless ``force``), else played and stored under the learned player's run; reference
+    against reference from ``references`` (played there once). The run's own pair is played by
     :func:`peecctl.core.experiments.evaluation.evaluate`, exactly as ``peecctl eval``; two runs' players by
     cross-play's :func:`play_pair`; a reference player's cell by :func:`play_with_reference`."""
     if episodes < 1:
@@ -247,6 +265,7 @@ def collect_panel(store, runs: Sequence[StoredRun], *, ks: Sequence[int] = REFER
     pursuers, evaders = panel_entrants(runs, ks)
     seeds = evaluation_seeds(eval_seed, episodes)
     cache = RecordCache(store, force=force, prepare=prepare, announce=announce)
+    references = references if references is not None else ReferenceCells()
 
     def play(pursuer: Entrant, evader: Entrant, owner_run: StoredRun) -> pd.DataFrame:
         if pursuer.learned and evader.learned and pursuer.key == evader.key:
@@ -265,9 +284,8 @@ def collect_panel(store, runs: Sequence[StoredRun], *, ks: Sequence[int] = REFER
             if only is not None and not only(pursuer, evader):
                 continue
             where = cell_set_id(pursuer, evader, episodes, eval_seed, checkpoint)
-            if where is None:  # reference against reference: no network, played every time
-                config = runs[0].config
-                records = play_with_reference(config, None, pursuer.key, evader.key, seeds=seeds, device=device)
+            if where is None:  # reference against reference: no network, not stored
+                records = references.records(runs[0].config, pursuer.key, evader.key, seeds, device)
                 cells.append(Cell(i, j, None, None, records, True))
                 continue
             owner, eval_set = where
