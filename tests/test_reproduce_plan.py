@@ -168,7 +168,7 @@ def test_cpu_kinds_from_flags(tmp_path):
 def test_dry_run_prints_the_plan_and_creates_nothing(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     result = CliRunner().invoke(app, ["reproduce", "--dry-run", "--budget", "quick", "--seeds", "0,1",
-                                      "--only", "table1,exploit", "--json"])
+                                      "--only", "table1,exploit", "--export", "results/quick", "--json"])
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     assert [j["job"] for j in data["jobs"]][:2] == ["shadow-seed0", "shadow-seed1"] and len(data["jobs"]) == 24
@@ -217,6 +217,14 @@ def test_bad_options_exit_2_with_one_line_and_start_nothing(tmp_path, monkeypatc
     assert result.exit_code == 2
     assert message in result.output and len(result.output.strip().splitlines()) == 1
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_export_that_is_a_file_is_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "results").write_text("not a folder")
+    result = CliRunner().invoke(app, ["reproduce", "--only", "table1", "--export", "results"])
+    assert result.exit_code == 2 and "--export results: a file, not a folder" in result.output
+    assert len(result.output.strip().splitlines()) == 1 and sorted(p.name for p in tmp_path.iterdir()) == ["results"]
 
 
 def test_ablation_switches_match_the_ablation_table():

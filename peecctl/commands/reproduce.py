@@ -46,7 +46,7 @@ def reproduce(
     experiment: Annotated[str | None, typer.Option("--experiment", help="The experiment of the training jobs (default: reproduce-BUDGET).")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the plan (its jobs, analyses and estimated time) and change nothing.")] = False,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto (every worker).")] = "cpu",
-    export: Annotated[Path | None, typer.Option("--export", metavar="DIR", help="Write the finished runs as gzip-compressed bundles without checkpoints into DIR (one reproduce-BUDGET-seedS.bundle.db.gz per seed, each exploit-RUN.bundle.db.gz), for `peecctl import` anywhere.")] = None,
+    export: Annotated[Path | None, typer.Option("--export", metavar="DIR", help="Write the finished runs as gzip-compressed bundles without checkpoints into DIR, made when missing (one reproduce-BUDGET-seedS.bundle.db.gz per seed, each exploit-RUN.bundle.db.gz), for `peecctl import` anywhere.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", metavar="FILE.md", help="Write the results report (figures in <stem>_files/, marl-eval's JSON in <stem>_marl_eval.json).")] = None,
     db: Annotated[str | None, typer.Option("--db", metavar="PATH_OR_URL", help="The experiment store (default: the root --db).")] = None,
     as_json: JsonFlag = False,
@@ -76,8 +76,8 @@ def reproduce(
     seed_list = list(range(MIN_SEEDS[budget])) if seed_list is None else seed_list
     check_executor(executor, workers=workers, address=address)
     check_held_out(eval_episodes, None, out, episodes_option="--eval-episodes")
-    if export is not None and not export.is_dir():
-        raise UsageError(f"--export {export}: not a folder; create it first (e.g. mkdir -p {export})")
+    if export is not None and export.exists() and not export.is_dir():
+        raise UsageError(f"--export {export}: a file, not a folder; name a folder (a missing one is made)")
     device = resolve_device(device)
     base = budget_config(budget, set_)
     plan = plan_reproduction(budget, seed_list, parts, base, eval_episodes=eval_episodes, device=device,
@@ -86,6 +86,8 @@ def reproduce(
         store = _existing_store(ctx, db)
         _print_plan(plan, store, as_json, local_workers(workers))
         return
+    if export is not None:
+        export.mkdir(parents=True, exist_ok=True)
     _run(ctx, plan, executor=executor, workers=workers, address=address, resume=resume, device=device, db=db,
          as_json=as_json, exploit_base=budget_config(EXPLOIT_PROFILE, set_)({"name": SHADOW}), out=out,
          export=export)
