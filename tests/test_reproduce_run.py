@@ -7,6 +7,7 @@ import json
 import multiprocessing
 import os
 import signal
+import sqlite3
 import threading
 import time
 
@@ -128,7 +129,6 @@ def exploited(tmp_path_factory):
     """A store where `reproduce --only exploit,uncertainty` ran on seed 0: SHADOW's run, its best responses."""
     folder = tmp_path_factory.mktemp("reproduce")
     db = folder / "runs.db"
-    (folder / "results").mkdir()
     result = cli("--db", db, "reproduce", "--seeds", "0", "--only", "exploit", "--workers", 1, "--eval-episodes", EVAL,
                  *TINY, "--export", folder / "results", "--json")
     assert result.exit_code == 0, result.output
@@ -160,6 +160,18 @@ def test_exploit_freezes_each_seeds_shadow_and_measures_both_roles(exploited):
     assert again.exit_code == 0, again.output
     assert json.loads(again.stdout)["jobs"][0]["skipped"] is True
     assert json.loads(again.stdout)["exploit"] == out["exploit"]
+
+
+def test_a_shadow_run_without_its_checkpoint_reads_its_stored_best_responses(exploited, tmp_path):
+    db, out = exploited
+    moved = tmp_path / "runs.db"
+    with sqlite3.connect(db) as source, sqlite3.connect(moved) as copy:  # the store's WAL pages included
+        source.backup(copy)  # without the artifacts folder beside it, as a run imported from its bundle
+    again = cli("--db", moved, "reproduce", "--seeds", "0", "--only", "exploit", "--workers", 1, "--eval-episodes",
+                EVAL, *TINY, "--resume", "--json")
+    assert again.exit_code == 0, again.output
+    assert json.loads(again.stdout)["exploit"] == out["exploit"]
+    assert not (tmp_path / "artifacts").exists() or not any((tmp_path / "artifacts").rglob("*.pt"))
 
 
 def test_uncertainty_and_sensitivity_run_on_shadows_runs(exploited):

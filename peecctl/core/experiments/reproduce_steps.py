@@ -29,7 +29,7 @@ from peecctl.core.experiments.exploit import (
     exploit_experiment,
     plan_exploit,
 )
-from peecctl.core.experiments.panel import PanelResult, analyze_panel, collect_panel
+from peecctl.core.experiments.panel import PanelResult, ReferenceCells, analyze_panel, collect_panel
 from peecctl.core.experiments.reproduce import (
     EXPLOIT_PROFILE,
     EXPLOIT_ROLES,
@@ -50,8 +50,9 @@ from peecctl.core.experiments.sensitivity import (
     uncertainty_analysis,
 )
 from peecctl.core.foundation.config import PEECConfig
-from peecctl.core.foundation.errors import UsageError
+from peecctl.core.foundation.errors import CheckpointError, UsageError
 from peecctl.core.simulation.reference import REFERENCE_EVADERS
+from peecctl.core.store.checkpoints import find_checkpoint
 
 Announce = Callable[[str], None] | None
 
@@ -85,10 +86,10 @@ def run_panel(store, plan: Plan, finished: Mapping[str, str], *, device: str = "
     """``peecctl panel RUN`` of every FINISHED run of the plan, one run at a time: its players against
     the reference players and each other (no cross-play between runs), cells stored and reused; each
     result without its records (the report reads the analysis)."""
-    results = []
+    results, references = [], ReferenceCells()
     for info in _runs(store, [finished[p.job.name] for p in plan.jobs if p.job.name in finished]):
         played = collect_panel(store, [info], episodes=plan.eval_episodes, eval_seed=info.config.evaluation.seed,
-                               device=device, prepare=prepare, announce=announce)
+                               device=device, prepare=prepare, announce=announce, references=references)
         results.append(analyze_panel(played))
         played.release_records()
     return results
@@ -189,12 +190,24 @@ def run_uncertainty(store, plan: Plan, finished: Mapping[str, str], best: str | 
     return results, notes
 
 
+def has_checkpoint_file(store, info: StoredRun) -> bool:
+    """Whether the checkpoint ``info`` plays is on this machine (a run imported from a bundle has none)."""
+    try:
+        return find_checkpoint(store, info.run_id, step=info.checkpoint).file.is_file()
+    except CheckpointError:
+        return False
+
+
 def plan_best_responses(store, plan: Plan, finished: Mapping[str, str], base: PEECConfig, *,
                         device: str = "cpu") -> dict[str, tuple[StoredRun, list[BestResponse]]]:
     """SHADOW run id -> (its stored run, the best responses to its players): both roles, fresh,
-    seeds :data:`EXPLOIT_SEEDS`, ``base`` (the exploit budget's recipe) as their recipe."""
+    seeds :data:`EXPLOIT_SEEDS`, ``base`` (the exploit budget's recipe) as their recipe. A run whose
+    checkpoint is not on this machine (imported) is left out: its best responses are frozen to a file
+    it has not, so only their stored results can be read."""
     out = {}
     for info in _runs(store, _jobs_of(plan, (SHADOW,), finished)):
+        if not has_checkpoint_file(store, info):
+            continue
         responses = plan_exploit(store, info, roles=EXPLOIT_ROLES, method=SHADOW, inits=("fresh",),
                                  seeds=EXPLOIT_SEEDS, base=base, profile=EXPLOIT_PROFILE, episodes=None, device=device)
         out[info.run_id] = (info, responses)
@@ -223,5 +236,5 @@ def run_exploit(store, targets: Mapping[str, tuple[StoredRun, list[BestResponse]
     return results
 
 
-__all__ = ["PoolSeed", "Sensitivity", "run_pool", "best_baseline", "exploit_experiment", "finished_runs", "plan_best_responses", "run_exploit",
+__all__ = ["PoolSeed", "Sensitivity", "run_pool", "best_baseline", "exploit_experiment", "finished_runs", "has_checkpoint_file", "plan_best_responses", "run_exploit",
            "run_panel", "run_sensitivity", "run_uncertainty"]

@@ -4,7 +4,8 @@
 (:mod:`peecctl.core.experiments.reproduce_steps`), reads each training part's held-out values
 (:mod:`peecctl.core.experiments.reproduce_results`) and judges SPEC 7's claims. Best responses
 (the exploit part) are trained by ``train_responses`` when one is given (``peecctl reproduce``);
-without it only the FINISHED ones are read (``peecctl report``), so a report never trains.
+without it only the FINISHED ones are read (``peecctl report``), so a report never trains; so are
+those of a SHADOW run imported without its checkpoint (nothing to freeze).
 :func:`plan_of_experiment` rebuilds the plan of a reproduction experiment from its runs, so its
 report can be made again from the store (or from imported bundles) alone.
 """
@@ -122,17 +123,23 @@ def analyse(store, plan: Plan, *, exploit_base=None, train_responses: TrainRespo
                 summaries[run_id] = train_responses(exploit_experiment(run_id), [r.job for r in responses])
                 results.unfinished += [s for s in summaries[run_id] if s["status"] != "FINISHED"]
             results.exploit = run_exploit(store, targets, summaries, episodes=plan.eval_episodes, **common)
-        else:
-            results.exploit = _stored_exploit(store, plan, finished, **common)
+        results.exploit.update(_stored_exploit(store, plan, finished, skip=set(targets), **common))
+        results.exploit = {run: results.exploit[run] for run in _shadow_runs(plan, finished) if run in results.exploit}
     results.claims = judge(claims)
     return results
 
 
-def _stored_exploit(store, plan: Plan, finished: Mapping[str, str], **common) -> dict[str, ExploitResult]:
-    """What the FINISHED best responses to each SHADOW run gain (none trained here)."""
+def _shadow_runs(plan: Plan, finished: Mapping[str, str]) -> list[str]:
+    """The FINISHED runs of Table 1's SHADOW row, in the plan's (seed) order."""
+    return [finished[p.job.name] for p in plan.jobs_of("table1") if ("table1", SHADOW) in p.uses and
+            p.job.name in finished]
+
+
+def _stored_exploit(store, plan: Plan, finished: Mapping[str, str], *, skip=frozenset(),
+                   **common) -> dict[str, ExploitResult]:
+    """What the FINISHED best responses to each SHADOW run but those in ``skip`` gain (none trained here)."""
     out = {}
-    ids = [finished[p.job.name] for p in plan.jobs_of("table1") if ("table1", SHADOW) in p.uses and
-           p.job.name in finished]
+    ids = [run for run in _shadow_runs(plan, finished) if run not in skip]
     for target in (stored_runs(store, ids, "latest") if ids else []):
         found = response_runs(store, target)
         if found:
