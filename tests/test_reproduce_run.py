@@ -174,6 +174,25 @@ def test_a_shadow_run_without_its_checkpoint_reads_its_stored_best_responses(exp
     assert not (tmp_path / "artifacts").exists() or not any((tmp_path / "artifacts").rglob("*.pt"))
 
 
+def test_a_run_without_its_checkpoint_or_panel_cells_is_left_out_of_the_panel_with_a_note(exploited, tmp_path):
+    from peecctl.core.experiments.reproduce_steps import run_panel
+
+    db, out = exploited
+    moved = tmp_path / "runs.db"
+    with sqlite3.connect(db) as source, sqlite3.connect(moved) as copy:
+        source.backup(copy)
+    store = Store(str(moved))
+    plan = plan_reproduction("quick", [0], ("panel",), budget_config("quick", TINY[1::2]), eval_episodes=EVAL)
+    finished = finished_runs(store, plan)
+    # exploit stored the run's panel cells: one of them gone, as from a bundle exported before its panel
+    assert store.delete_eval_sets([(finished["shadow-seed0"], f"panel-n{EVAL}-s20240601+pursuer=scripted-k40")]) == EVAL
+    results, notes = run_panel(store, plan, finished)
+    assert results == [] and len(notes) == 1
+    assert notes[0].startswith("shadow") and finished["shadow-seed0"] in notes[0] and "not on this machine" in notes[0]
+    with_checkpoints, none = run_panel(Store(str(db)), plan, finished_runs(Store(str(db)), plan))
+    assert none == [] and len(with_checkpoints) == 1
+
+
 def test_uncertainty_and_sensitivity_run_on_shadows_runs(exploited):
     db, out = exploited
     store = Store(str(db))

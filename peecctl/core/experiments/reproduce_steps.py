@@ -82,17 +82,25 @@ def _jobs_of(plan: Plan, configurations: Sequence[str], finished: Mapping[str, s
 
 
 def run_panel(store, plan: Plan, finished: Mapping[str, str], *, device: str = "cpu", prepare=None,
-              announce: Announce = None) -> list[PanelResult]:
-    """``peecctl panel RUN`` of every FINISHED run of the plan, one run at a time: its players against
-    the reference players and each other (no cross-play between runs), cells stored and reused; each
-    result without its records (the report reads the analysis)."""
-    results, references = [], ReferenceCells()
+              announce: Announce = None) -> tuple[list[PanelResult], list[str]]:
+    """(``peecctl panel RUN`` of every FINISHED run of the plan, notes): one run at a time, its players
+    against the reference players and each other (no cross-play between runs), cells stored and reused;
+    each result without its records (the report reads the analysis). A run with cells to play but no
+    checkpoint here (imported from a bundle without its panel) is left out with a note."""
+    results, notes, references = [], [], ReferenceCells()
     for info in _runs(store, [finished[p.job.name] for p in plan.jobs if p.job.name in finished]):
-        played = collect_panel(store, [info], episodes=plan.eval_episodes, eval_seed=info.config.evaluation.seed,
-                               device=device, prepare=prepare, announce=announce, references=references)
+        try:
+            played = collect_panel(store, [info], episodes=plan.eval_episodes, eval_seed=info.config.evaluation.seed,
+                                   device=device, prepare=prepare, announce=announce, references=references)
+        except CheckpointError:
+            if has_checkpoint_file(store, info):
+                raise
+            notes.append(f"{info.label} ({info.run_id}): left out of the panel, some of its cells are not stored and "
+                         "its checkpoint is not on this machine (imported?): import the bundle that holds its panel")
+            continue
         results.append(analyze_panel(played))
         played.release_records()
-    return results
+    return results, notes
 
 
 @dataclass

@@ -103,7 +103,8 @@ def analyse(store, plan: Plan, *, exploit_base=None, train_responses: TrainRespo
     if "pool" in asked:
         results.pool = run_pool(store, plan, finished, **common)
     if "panel" in asked:
-        results.panel = run_panel(store, plan, finished, **common)
+        results.panel, notes = run_panel(store, plan, finished, **common)
+        results.notes += notes
     if "sensitivity" in asked:
         results.sensitivity = run_sensitivity(store, plan, finished, results.best_baseline, **common)
         if results.sensitivity is not None and SHADOW in table1:
