@@ -244,6 +244,20 @@ def test_ctrl_c_leaves_the_unfinished_runs_killed(tmp_path):
     assert store.run(runs["id"].iloc[0])["error"] == "stopped by Ctrl-C"
 
 
+def test_an_interrupt_just_after_a_run_is_written_finished_leaves_it_finished(tmp_path):
+    # the window SIGTERM hit in a test of `reproduce`: the result written, the driver not yet on
+    store = Store(str(tmp_path / "runs.db"))
+    jobs = sweep_jobs({"plain": tiny()}, [0, 1], eval_episodes=EVAL)
+
+    def interrupt(summary):
+        raise KeyboardInterrupt
+
+    with pytest.raises(SweepInterrupted) as stopped:
+        run_sweep(store, "exp", jobs, InlineExecutor(), progress=False, on_result=interrupt)
+    assert [s["status"] for s in stopped.value.summaries] == ["FINISHED", "PENDING"]
+    assert store.runs(experiment="exp")["status"].tolist() == ["FINISHED"]
+
+
 def test_a_local_worker_reports_the_episodes_its_job_has_trained():
     import time
 

@@ -809,6 +809,9 @@ def run_sweep(store, experiment: str, jobs: Sequence[Job], executor: Executor, *
                 "stopped by Ctrl-C" if isinstance(exc, KeyboardInterrupt) else f"the sweep's driver failed: {_describe(exc)}")
             status = RunStatus.KILLED if isinstance(exc, KeyboardInterrupt) else RunStatus.FAILED
             for job, run_id in in_flight.values():
+                if store.run(run_id)["status"] == RunStatus.FINISHED.value:  # ended just before the interrupt
+                    summaries.setdefault(job.name, _summary(job, run_id, RunStatus.FINISHED.value))
+                    continue
                 store.end_run(run_id, status, error=reason)
                 summaries[job.name] = _summary(job, run_id, status.value, error=reason)
             for job in jobs:
