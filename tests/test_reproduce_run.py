@@ -162,11 +162,18 @@ def test_exploit_freezes_each_seeds_shadow_and_measures_both_roles(exploited):
     assert json.loads(again.stdout)["exploit"] == out["exploit"]
 
 
+def _without_artifacts(db, folder):
+    """A copy of the store ``db`` in ``folder`` (its WAL pages included) without the artifacts folder
+    beside it, as runs imported from their bundles."""
+    moved = folder / "runs.db"
+    with sqlite3.connect(db) as source, sqlite3.connect(moved) as copy:
+        source.backup(copy)
+    return moved
+
+
 def test_a_shadow_run_without_its_checkpoint_reads_its_stored_best_responses(exploited, tmp_path):
     db, out = exploited
-    moved = tmp_path / "runs.db"
-    with sqlite3.connect(db) as source, sqlite3.connect(moved) as copy:  # the store's WAL pages included
-        source.backup(copy)  # without the artifacts folder beside it, as a run imported from its bundle
+    moved = _without_artifacts(db, tmp_path)
     again = cli("--db", moved, "reproduce", "--seeds", "0", "--only", "exploit", "--workers", 1, "--eval-episodes",
                 EVAL, *TINY, "--resume", "--json")
     assert again.exit_code == 0, again.output
@@ -178,9 +185,7 @@ def test_a_run_without_its_checkpoint_or_panel_cells_is_left_out_of_the_panel_wi
     from peecctl.core.experiments.reproduce_steps import run_panel
 
     db, out = exploited
-    moved = tmp_path / "runs.db"
-    with sqlite3.connect(db) as source, sqlite3.connect(moved) as copy:
-        source.backup(copy)
+    moved = _without_artifacts(db, tmp_path)
     store = Store(str(moved))
     plan = plan_reproduction("quick", [0], ("panel",), budget_config("quick", TINY[1::2]), eval_episodes=EVAL)
     finished = finished_runs(store, plan)

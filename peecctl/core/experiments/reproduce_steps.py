@@ -76,7 +76,7 @@ def best_baseline(table1: Mapping[str, Configuration]) -> str | None:
     return best_of({n: c for n, c in table1.items() if n != SHADOW}, "")
 
 
-def _jobs_of(plan: Plan, configurations: Sequence[str], finished: Mapping[str, str]) -> list[str]:
+def table1_runs(plan: Plan, configurations: Sequence[str], finished: Mapping[str, str]) -> list[str]:
     return [finished[p.job.name] for p in plan.jobs_of("table1")
             if p.configuration in configurations and p.job.name in finished]
 
@@ -165,7 +165,7 @@ def run_sensitivity(store, plan: Plan, finished: Mapping[str, str], best: str | 
                     prepare=None, announce: Announce = None) -> Sensitivity | None:
     """Every sweep of :data:`SWEEPS` on the FINISHED runs of SHADOW and ``best``, every seed."""
     models = tuple(m for m in (SHADOW, best) if m is not None)
-    ids = _jobs_of(plan, models, finished)
+    ids = table1_runs(plan, models, finished)
     if not ids:
         return None
     sweeps = {}
@@ -182,7 +182,7 @@ def run_uncertainty(store, plan: Plan, finished: Mapping[str, str], best: str | 
     """(run id -> the sigma analysis of its held-out records, notes) for SHADOW's and ``best``'s runs
     with a pursuer opponent model (one without predicts no sigma: a note says so)."""
     results, notes = {}, []
-    for info in _runs(store, _jobs_of(plan, tuple(m for m in (SHADOW, best) if m is not None), finished)):
+    for info in _runs(store, table1_runs(plan, tuple(m for m in (SHADOW, best) if m is not None), finished)):
         if not info.config.agents.pursuer.opponent_model.enabled:
             notes.append(f"{info.label} ({info.run_id}) has no pursuer opponent model: no sigma to analyse")
             continue
@@ -213,7 +213,7 @@ def plan_best_responses(store, plan: Plan, finished: Mapping[str, str], base: PE
     checkpoint is not on this machine (imported) is left out: its best responses are frozen to a file
     it has not, so only their stored results can be read."""
     out = {}
-    for info in _runs(store, _jobs_of(plan, (SHADOW,), finished)):
+    for info in _runs(store, table1_runs(plan, (SHADOW,), finished)):
         if not has_checkpoint_file(store, info):
             continue
         responses = plan_exploit(store, info, roles=EXPLOIT_ROLES, method=SHADOW, inits=("fresh",),
@@ -244,5 +244,5 @@ def run_exploit(store, targets: Mapping[str, tuple[StoredRun, list[BestResponse]
     return results
 
 
-__all__ = ["PoolSeed", "Sensitivity", "run_pool", "best_baseline", "exploit_experiment", "finished_runs", "has_checkpoint_file", "plan_best_responses", "run_exploit",
+__all__ = ["PoolSeed", "Sensitivity", "run_pool", "best_baseline", "exploit_experiment", "finished_runs", "has_checkpoint_file", "table1_runs", "plan_best_responses", "run_exploit",
            "run_panel", "run_sensitivity", "run_uncertainty"]

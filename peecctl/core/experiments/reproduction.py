@@ -55,6 +55,7 @@ from peecctl.core.experiments.reproduce_steps import (
     run_pool,
     run_sensitivity,
     run_uncertainty,
+    table1_runs,
 )
 from peecctl.core.experiments.runs import stored_runs
 from peecctl.core.experiments.sensitivity import UncertaintyResult
@@ -124,23 +125,17 @@ def analyse(store, plan: Plan, *, exploit_base=None, train_responses: TrainRespo
                 summaries[run_id] = train_responses(exploit_experiment(run_id), [r.job for r in responses])
                 results.unfinished += [s for s in summaries[run_id] if s["status"] != "FINISHED"]
             results.exploit = run_exploit(store, targets, summaries, episodes=plan.eval_episodes, **common)
-        results.exploit.update(_stored_exploit(store, plan, finished, skip=set(targets), **common))
-        results.exploit = {run: results.exploit[run] for run in _shadow_runs(plan, finished) if run in results.exploit}
+        found = {**results.exploit, **_stored_exploit(store, plan, finished, skip=set(targets), **common)}
+        results.exploit = {run: found[run] for run in table1_runs(plan, (SHADOW,), finished) if run in found}
     results.claims = judge(claims)
     return results
-
-
-def _shadow_runs(plan: Plan, finished: Mapping[str, str]) -> list[str]:
-    """The FINISHED runs of Table 1's SHADOW row, in the plan's (seed) order."""
-    return [finished[p.job.name] for p in plan.jobs_of("table1") if ("table1", SHADOW) in p.uses and
-            p.job.name in finished]
 
 
 def _stored_exploit(store, plan: Plan, finished: Mapping[str, str], *, skip=frozenset(),
                    **common) -> dict[str, ExploitResult]:
     """What the FINISHED best responses to each SHADOW run but those in ``skip`` gain (none trained here)."""
     out = {}
-    ids = [run for run in _shadow_runs(plan, finished) if run not in skip]
+    ids = [run for run in table1_runs(plan, (SHADOW,), finished) if run not in skip]
     for target in (stored_runs(store, ids, "latest") if ids else []):
         found = response_runs(store, target)
         if found:
