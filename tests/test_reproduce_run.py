@@ -332,3 +332,27 @@ def test_the_results_tables_are_in_the_results_json(exploited, tmp_path):
         assert row[metric] == ("—" if low_high is None else
                                f"{format_value(entry['iqm'][metric])} [{format_value(low_high[0])}, "
                                f"{format_value(low_high[1])}]")
+
+
+def test_the_dry_run_prices_only_the_analyses_the_store_does_not_hold(exploited, tmp_path):
+    from peecctl.core.experiments.rates import estimate_plan
+
+    db, _ = exploited
+    plan = plan_reproduction("quick", [0], ("panel", "exploit"), budget_config("quick", TINY[1::2]), eval_episodes=EVAL)
+    others = len(plan.jobs) - 1  # the panel asks for Table 1's runs; the store has SHADOW's only
+    response = budget_config("quick")({"name": "shadow"})
+    _, fresh, _ = estimate_plan(plan, None, "avx512-bf16", response)
+    assert {a["part"]: (a["held_out_episodes"], a["best_responses"]) for a in fresh} == {
+        "panel": ((others + 1) * 9 * EVAL, 0), "exploit": (14 * EVAL, 6)}  # nothing stored: everything priced
+    _, analyses, _ = estimate_plan(plan, Store(str(db)), "avx512-bf16", response)
+    assert [(a["held_out_episodes"], a["best_responses"]) for a in analyses] == [(others * 9 * EVAL, 0), (0, 0)]
+    assert analyses[1]["seconds"] == 0.0 and analyses[0]["seconds"] > 0.0
+    assert f"{9 * EVAL} of {(others + 1) * 9 * EVAL} episodes stored" in analyses[0]["source"]
+    assert f"{14 * EVAL} of {14 * EVAL} episodes stored, 6 of 6 best responses" in analyses[1]["source"]
+    moved = _without_artifacts(db, tmp_path)
+    store = Store(str(moved))
+    run = finished_runs(store, plan)["shadow-seed0"]
+    assert store.delete_eval_sets([(run, f"panel-n{EVAL}-s20240601+pursuer=scripted-k40")]) == EVAL
+    _, analyses, _ = estimate_plan(plan, store, "avx512-bf16", response)
+    assert [(a["held_out_episodes"], a["best_responses"]) for a in analyses] == [
+        (others * 9 * EVAL + EVAL, 0), (EVAL, 0)]

@@ -59,7 +59,7 @@ def test_a_seed_against_the_pooled_direction_makes_it_inconclusive():
     e = compare_groups("A beats B", a, b, pooled(a), pooled(b), HIGHER)
     ((name, reason),) = judge(e)
     assert e.seed_signs == (1, 1, -1)
-    assert name == INCONCLUSIVE and "1 of 3 seeds go another way" in reason
+    assert name == INCONCLUSIVE and "1 of 3 seeds goes another way" in reason
 
 
 def test_the_opposite_direction_significant_refutes():

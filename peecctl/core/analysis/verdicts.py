@@ -167,6 +167,7 @@ def verdict(evidence: Evidence, alpha: float = ALPHA) -> tuple[str, str]:
         reasons.append(f"pooled episodes: {way}, FDR p = {_p(e.pooled_p_fdr)}")
         if np.isfinite(e.pooled_p_fdr) and e.pooled_p_fdr < alpha:
             against = [i for i, s in enumerate(e.seed_signs) if s != pooled_dir]
-            reasons.append(f"but {len(against)} of {len(e.seed_signs)} seeds go another way" if e.seed_signs
+            verb = "goes" if len(against) == 1 else "go"
+            reasons.append(f"but {len(against)} of {len(e.seed_signs)} seeds {verb} another way" if e.seed_signs
                            else "but the seeds are not paired")
     return INCONCLUSIVE, "; ".join(reasons)

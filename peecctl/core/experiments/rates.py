@@ -20,9 +20,12 @@ from importlib import resources
 import pandas as pd
 import tomllib
 
+from peecctl.core.experiments.evalsets import EvalSetId
+from peecctl.core.experiments.exploit import exploit_experiment
 from peecctl.core.experiments.reproduce import EXPLOIT_PROFILE, SHADOW, recipe_key
 from peecctl.core.experiments.reproduce_steps import finished_runs
 from peecctl.core.foundation.config import from_stored
+from peecctl.core.simulation.reference import REFERENCE_EVADERS
 
 RATES_FILE = "rates.toml"
 
@@ -94,6 +97,57 @@ class Rates:
         return Estimate(float(rate) * episodes / 1000.0, f"measured on {self.kind}")
 
 
+#: the game settings a sensitivity sweep pins (its sets carry them as overrides)
+SWEPT_KEYS = ("game.shooting_radius", "game.speed_ratio")
+
+
+def _sets(store, run_id: str, episodes: int) -> list[tuple[EvalSetId, int]]:
+    """(set id, stored episodes) of a run's evaluation sets of ``episodes`` held-out episodes."""
+    out, sets = [], store.eval_sets(run_id)
+    for text, count in zip(sets["eval_set"], sets["episodes"], strict=True):
+        ident = EvalSetId.read(str(text))
+        if ident is not None and ident.episodes == episodes and ident.checkpoint is None:
+            out.append((ident, int(count)))
+    return out
+
+
+def _plain_panel(ident: EvalSetId) -> bool:
+    return ident.kind == "panel" and not ident.overrides and not ident.digests
+
+
+def _finished_ids(store, experiment: str) -> list[str]:
+    if experiment not in set(store.experiments()["name"]):
+        return []
+    return store.runs(experiment=experiment, status="FINISHED")["id"].tolist()
+
+
+def stored_work(store, plan, step, finished) -> tuple[int, int]:
+    """(held-out episodes, best responses) of analysis ``step`` that the store already holds for the
+    plan's FINISHED runs: they are read, not played or trained again. Counted from the stored sets of
+    the step's runs: the panel's cells (``panel`` sets and the held-out set), the pool's cross-play among the seed's runs and
+    its cells against the reference evaders, the sweeps' sets with r_sh or rho pinned, exploit's
+    FINISHED best responses, their cross-play with the frozen run and its panel cells."""
+    runs = [finished[job] for job in step.jobs if job in finished]
+    mine, episodes, responses = set(runs), 0, 0
+    for run in runs:
+        extra = set(_finished_ids(store, exploit_experiment(run))) if step.part == "exploit" else set()
+        responses += len(extra)
+        for ident, count in _sets(store, run, plan.eval_episodes):
+            if step.part == "panel":
+                episodes += count * (_plain_panel(ident) or ident.is_plain)  # its pair: the held-out set
+            elif step.part == "pool":
+                episodes += count * ((ident.kind == "crossplay" and ident.evader in mine)
+                                     or (_plain_panel(ident) and ident.evader in REFERENCE_EVADERS))
+            elif step.part == "sensitivity":
+                episodes += count * any(o.split("=")[0] in SWEPT_KEYS for o in ident.overrides)
+            elif step.part == "exploit":
+                episodes += count * (_plain_panel(ident) or (ident.kind == "crossplay" and ident.evader in extra))
+        for response in extra:
+            episodes += sum(count for ident, count in _sets(store, response, plan.eval_episodes)
+                            if ident.kind == "crossplay" and ident.evader == run)
+    return episodes, responses
+
+
 def estimate_plan(plan, store, kind: str, response_config, workers: int = 1) -> tuple[list[dict], list[dict], dict]:
     """(job rows, analysis rows, totals) of a reproduction plan with their estimated seconds on a
     machine of ``kind``; ``store`` (or None) gives its FINISHED jobs and their measured seconds;
@@ -101,7 +155,8 @@ def estimate_plan(plan, store, kind: str, response_config, workers: int = 1) -> 
     exploit budget). The total leaves unknown estimates out (``totals["unknown"]`` counts them).
     ``totals["wall_seconds"]``: the training jobs shared among ``workers`` and the analyses one
     after another (as `reproduce` runs them); a job's rate is its wall seconds with as many jobs
-    beside it as its measurement says."""
+    beside it as its measurement says. An analysis is priced on what the store does not hold yet
+    (:func:`stored_work`)."""
     finished = finished_runs(store, plan) if store is not None else {}
     measured = store_seconds(store, plan.experiment) if store is not None else {}
     rates = Rates(kind, plan.budget, measured)
@@ -115,13 +170,21 @@ def estimate_plan(plan, store, kind: str, response_config, workers: int = 1) -> 
                      "estimate_s": estimate.seconds, "source": estimate.source})
     analyses = []
     for step in plan.analyses:
-        play = rates.held_out(step.held_out_episodes)
+        stored_episodes, stored_responses = stored_work(store, plan, step, finished) if store is not None else (0, 0)
+        episodes = max(0, step.held_out_episodes - stored_episodes)
+        trained = max(0, step.best_responses - stored_responses)
+        play = rates.held_out(episodes)
         seconds, source = play.seconds, play.source
+        if trained:
+            seconds += trained * responses.seconds
         if step.best_responses:
-            seconds += step.best_responses * responses.seconds
             source = f"{play.source}; best responses: {responses.source}"
-        analyses.append({"part": step.part, "what": step.text, "held_out_episodes": step.held_out_episodes,
-                         "best_responses": step.best_responses, "seconds": seconds, "source": source})
+        if stored_episodes or stored_responses:
+            source += f"; {step.held_out_episodes - episodes} of {step.held_out_episodes} episodes stored"
+            if step.best_responses:
+                source += f", {step.best_responses - trained} of {step.best_responses} best responses"
+        analyses.append({"part": step.part, "what": step.text, "held_out_episodes": episodes,
+                         "best_responses": trained, "seconds": seconds, "source": source})
     parts = [row["seconds"] for row in (*jobs, *analyses)]
     training = math.fsum(j["seconds"] for j in jobs if math.isfinite(j["seconds"]))
     analysing = math.fsum(a["seconds"] for a in analyses if math.isfinite(a["seconds"]))
