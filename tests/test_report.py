@@ -478,6 +478,9 @@ def test_cli_table_and_reference_choices(cli, planted, tmp_path):
         (("--experiment", "table1", "--reference", "periodic"), "2 selected runs have that method"),
         (("--experiment", "table1", "--reference", "random-untested"), "not among the selected runs"),
         (("--experiment", "table1", "--out", "missing-dir/r.md"), "folder missing-dir does not exist"),
+        (("--experiment", "reproduce-quick,table1"), "several experiments must be distinct reproductions"),
+        (("--experiment", "reproduce-quick,reproduce-quick"), "several experiments must be distinct reproductions"),
+        (("--experiment", "reproduce-nope"), "reproduce-nope"),
     ],
 )
 def test_cli_errors_are_one_line_exit_2(cli, planted, tmp_path, monkeypatch, args, message):

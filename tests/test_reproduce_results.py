@@ -115,6 +115,32 @@ def test_the_results_page_shows_claims_table1_and_writes_marl_eval(tmp_path):
                                        "results_marl_eval.json"]
 
 
+
+def test_two_reproductions_make_one_page_with_a_section_and_figures_per_budget(tmp_path):
+    import json
+
+    pages = []
+    for budget, shadow in (("quick", [0.60, 0.62, 0.58, 0.65, 0.61]), ("default", [0.30, 0.32, 0.28])):
+        seeds = list(range(len(shadow)))
+        plan = plan_reproduction(budget, seeds, ("table1",), budget_config(budget))
+        rows = table(shadow, [0.20] * len(seeds), {40: [0.40] * len(seeds)})
+        pages.append(Results(plan, parts={"table1": rows}, claims=judge(table1_claims(rows))))
+    files = write_results_report(pages, tmp_path / "results.md", source="test.db")
+    assert [f.name for f in files] == ["results.md", "quick-table1_intervals.png", "quick-table1_profile.png",
+                                       "default-table1_intervals.png", "default-table1_profile.png",
+                                       "results_marl_eval.json"]
+    text = files[0].read_text()
+    assert text.startswith("# The SHADOW paper reproduced\n")
+    quick, default = text.index("## The SHADOW paper reproduced: quick budget, seeds 0, 1, 2, 3, 4"), text.index(
+        "## The SHADOW paper reproduced: default budget, seeds 0, 1, 2")
+    assert quick < text.index("results_files/quick-table1_intervals.png") < default
+    assert default < text.index("results_files/default-table1_intervals.png")
+    assert text.count("### Claims") == 2 and "**reproduced**" in text[quick:default] and "\n## Claims" not in text
+    data = json.loads(files[-1].read_text())
+    assert sorted(data) == ["PEEC-default", "PEEC-quick"]
+    assert len(data["PEEC-default"]["table1"]["shadow"]) == 3 and len(data["PEEC-quick"]["table1"]["shadow"]) == 5
+
+
 # rliable 1.2.0's `get_interval_estimates(..., metrics.aggregate_iqm, reps=50000)` on these values,
 # computed in a separate environment where it imports (pandas 2.3.3, arch 7.2.0, numpy 2.4.6,
 # scipy 1.17.1; 2026-12-21): it does not import beside this project's pandas 3 (docs/reproduce.md).

@@ -14,7 +14,9 @@ from peecctl.core.foundation.errors import UsageError
 def report(
     ctx: typer.Context,
     experiment: Annotated[
-        str | None, typer.Option("--experiment", "-e", metavar="NAME", help="Report every run of this experiment.")
+        str | None, typer.Option("--experiment", "-e", metavar="NAME",
+                                  help="Report every run of this experiment; reproductions may be several, "
+                                       "comma-separated (reproduce-quick,reproduce-default): one page.")
     ] = None,
     runs: Annotated[
         str | None,
@@ -54,12 +56,13 @@ def report(
     check_selection(experiment, runs)
     refs = parse_run_list(runs) if runs is not None else None
     check_output(out)
-    store = open_store(ctx, db)
     if experiment is not None and experiment.startswith("reproduce-"):
         if reference is not None or eval_set is not None:
             raise UsageError("a reproduction's report has its own tests and sets: drop --reference and --eval-set")
-        _reproduction_report(store, experiment, out, as_json)
+        reproductions = _reproductions(experiment)
+        _reproduction_report(open_store(ctx, db), reproductions, out, as_json)
         return
+    store = open_store(ctx, db)
     run_ids = select_runs(store, experiment=experiment, runs=refs)
     result = build_report(store, run_ids, reference=reference, eval_set=eval_set)
     # Trajectories replay the reference's stored episodes with its policies: only a trained run has them.
@@ -79,21 +82,33 @@ def report(
     typer.echo(f"wrote {files[0]}" + (f" and {figures} figure(s) in {files[1].parent}" if figures else ""), err=True)
 
 
-def _reproduction_report(store, experiment: str, out: Path, as_json: bool) -> None:
-    """The results report of a ``peecctl reproduce`` experiment, from what the store holds (nothing
-    is trained; a missing held-out evaluation or panel cell is played from the run's checkpoint)."""
+def _reproductions(text: str) -> list[str]:
+    """``reproduce-quick,reproduce-default`` -> the names, each a reproduction's, none twice."""
+    names = [name.strip() for name in text.split(",")]
+    wrong = [name for name in names if not name.startswith("reproduce-")]
+    if wrong or len(set(names)) != len(names):
+        raise UsageError(f"--experiment {text!r}: several experiments must be distinct reproductions "
+                         "(reproduce-quick,reproduce-default)")
+    return names
+
+
+def _reproduction_report(store, experiments: list[str], out: Path, as_json: bool) -> None:
+    """The results report of ``peecctl reproduce`` experiments (one page), from what the store holds
+    (nothing is trained; a missing held-out evaluation or panel cell is played from the run's checkpoint)."""
     # lazy: the command's library loads when it runs, not when the CLI starts
     from peecctl.commands.reproduce import budget_config, print_results
     from peecctl.core.experiments.reproduction import analyse, plan_of_experiment
     from peecctl.core.report.reproduce_page import results_json, write_results_report
     from peecctl.core.store.engine import display_url
 
-    plan = plan_of_experiment(store, experiment, budget_config)
     announce = None if as_json else (lambda text: typer.echo(text, err=True))
-    results = analyse(store, plan, announce=announce)
+    results = [analyse(store, plan_of_experiment(store, name, budget_config), announce=announce)
+               for name in experiments]
     files = write_results_report(results, out, source=display_url(store.url))
     if as_json:
-        print_json(results_json(results, files))
+        data = [results_json(r, files) for r in results]
+        print_json(data[0] if len(data) == 1 else data)
     else:
-        print_results(results)
+        for r in results:
+            print_results(r)
     typer.echo(f"wrote {files[0]}, {len(files) - 2} figure(s) and {files[-1]}", err=True)

@@ -258,17 +258,46 @@ def marl_eval_path(out: str | os.PathLike) -> Path:
     return out.with_name(f"{out.stem}{MARL_EVAL_SUFFIX}")
 
 
-def write_results_report(results: Results, out: str | os.PathLike, *, source: str) -> list[Path]:
-    """The markdown, its figures and ``<stem>_marl_eval.json`` beside it; returns [markdown, *others]."""
-    table1 = {n: c for n, c in results.parts.get("table1", {}).items() if c.seeds}
+def write_results_report(results: Results | Sequence[Results], out: str | os.PathLike, *,
+                         source: str) -> list[Path]:
+    """The markdown, its figures and ``<stem>_marl_eval.json`` beside it; returns [markdown, *others].
+    Several reproductions (e.g. the quick and the default budget) make one page with a section per
+    reproduction, its figures named after its budget and its marl-eval environment ``PEEC-<budget>``."""
+    many = list(results) if not isinstance(results, Results) else [results]
+    if not many:
+        raise ValueError("no reproduction to report")
+    prefix = (lambda r: f"{r.plan.budget}-") if len(many) > 1 else (lambda r: "")
+
+    def table1(r: Results) -> dict[str, Configuration]:
+        return {n: c for n, c in r.parts.get("table1", {}).items() if c.seeds}
 
     def draw(folder: Path) -> dict[str, Path]:
-        if not table1:
-            return {}
-        return {INTERVALS_FIGURE: plot_intervals(table1, folder / INTERVALS_FIGURE),
-                PROFILE_FIGURE: plot_profile(table1, folder / PROFILE_FIGURE)}
+        figures = {}
+        for r in many:
+            if table1(r):
+                for name, plot in ((INTERVALS_FIGURE, plot_intervals), (PROFILE_FIGURE, plot_profile)):
+                    figures[prefix(r) + name] = plot(table1(r), folder / (prefix(r) + name))
+        return figures
 
-    files = write_page(out, draw, lambda links: results_markdown(results, links, source=source))
+    def markdown(links: Mapping[str, str]) -> str:
+        pages = [results_markdown(r, {n: links[prefix(r) + n] for n in (INTERVALS_FIGURE, PROFILE_FIGURE)
+                                      if prefix(r) + n in links}, source=source) for r in many]
+        if len(pages) == 1:
+            return pages[0]
+        budgets = [r.plan.budget for r in many]
+        head = ["# The SHADOW paper reproduced", "",
+                f"One section per budget ({', '.join(budgets)}), each with its own claims and verdicts.", ""]
+        return "\n".join([*head, *("\n".join(_demoted(page)) for page in pages)])
+
+    files = write_page(out, draw, markdown)
     path = marl_eval_path(out)
-    path.write_text(json.dumps(marl_eval_json(results.parts), indent=1), encoding="utf-8")
+    data = marl_eval_json(many[0].parts) if len(many) == 1 else {
+        environment: tasks for r in many
+        for environment, tasks in marl_eval_json(r.parts, environment=f"PEEC-{r.plan.budget}").items()}
+    path.write_text(json.dumps(data, indent=1), encoding="utf-8")
     return [*files, path]
+
+
+def _demoted(page: str) -> list[str]:
+    """A page's lines with each markdown heading one level lower (its title becomes a section)."""
+    return [f"#{line}" if line.startswith("#") else line for line in page.split("\n")]
