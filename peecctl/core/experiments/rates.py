@@ -124,9 +124,10 @@ def _finished_ids(store, experiment: str) -> list[str]:
 def stored_work(store, plan, step, finished) -> tuple[int, int]:
     """(held-out episodes, best responses) of analysis ``step`` that the store already holds for the
     plan's FINISHED runs: they are read, not played or trained again. Counted from the stored sets of
-    the step's runs: the panel's cells (``panel`` sets and the held-out set), the pool's cross-play among the seed's runs and
-    its cells against the reference evaders, the sweeps' sets with r_sh or rho pinned, exploit's
-    FINISHED best responses, their cross-play with the frozen run and its panel cells."""
+    the step's runs: the panel's cells (``panel`` sets and the held-out set); the pool's cross-play
+    among the seed's runs, its own pairs (the held-out sets) and its cells against the reference
+    evaders; the sweeps' sets with r_sh or rho pinned; exploit's FINISHED best responses, their
+    cross-play with the frozen run and its panel cells."""
     runs = [finished[job] for job in step.jobs if job in finished]
     mine, episodes, responses = set(runs), 0, 0
     for run in runs:
@@ -136,7 +137,7 @@ def stored_work(store, plan, step, finished) -> tuple[int, int]:
             if step.part == "panel":
                 episodes += count * (_plain_panel(ident) or ident.is_plain)  # its pair: the held-out set
             elif step.part == "pool":
-                episodes += count * ((ident.kind == "crossplay" and ident.evader in mine)
+                episodes += count * ((ident.kind == "crossplay" and ident.evader in mine) or ident.is_plain
                                      or (_plain_panel(ident) and ident.evader in REFERENCE_EVADERS))
             elif step.part == "sensitivity":
                 episodes += count * any(o.split("=")[0] in SWEPT_KEYS for o in ident.overrides)
