@@ -266,27 +266,24 @@ def write_results_report(results: Results | Sequence[Results], out: str | os.Pat
     many = list(results) if not isinstance(results, Results) else [results]
     if not many:
         raise ValueError("no reproduction to report")
-    prefix = (lambda r: f"{r.plan.budget}-") if len(many) > 1 else (lambda r: "")
-
-    def table1(r: Results) -> dict[str, Configuration]:
-        return {n: c for n, c in r.parts.get("table1", {}).items() if c.seeds}
+    prefixes = [f"{r.plan.budget}-" if len(many) > 1 else "" for r in many]
+    tables = [{n: c for n, c in r.parts.get("table1", {}).items() if c.seeds} for r in many]
 
     def draw(folder: Path) -> dict[str, Path]:
         figures = {}
-        for r in many:
-            if table1(r):
+        for prefix, table1 in zip(prefixes, tables, strict=True):
+            if table1:
                 for name, plot in ((INTERVALS_FIGURE, plot_intervals), (PROFILE_FIGURE, plot_profile)):
-                    figures[prefix(r) + name] = plot(table1(r), folder / (prefix(r) + name))
+                    figures[prefix + name] = plot(table1, folder / (prefix + name))
         return figures
 
     def markdown(links: Mapping[str, str]) -> str:
-        pages = [results_markdown(r, {n: links[prefix(r) + n] for n in (INTERVALS_FIGURE, PROFILE_FIGURE)
-                                      if prefix(r) + n in links}, source=source) for r in many]
+        pages = [results_markdown(r, {n: links[prefix + n] for n in (INTERVALS_FIGURE, PROFILE_FIGURE)
+                                      if prefix + n in links}, source=source) for r, prefix in zip(many, prefixes, strict=True)]
         if len(pages) == 1:
             return pages[0]
-        budgets = [r.plan.budget for r in many]
-        head = ["# The SHADOW paper reproduced", "",
-                f"One section per budget ({', '.join(budgets)}), each with its own claims and verdicts.", ""]
+        head = ["# The SHADOW paper reproduced", "", f"One section per budget ({', '.join(r.plan.budget for r in many)}), "
+                "each with its own claims and verdicts.", ""]
         return "\n".join([*head, *("\n".join(_demoted(page)) for page in pages)])
 
     files = write_page(out, draw, markdown)
