@@ -107,6 +107,14 @@ def test_runs_list_filters_by_status_method_and_experiment(cli, runs, db_path):
     assert _ids(cli, db_path, "--experiment", "baselines", "--method", "shadow") == ["dddd00000004"]
 
 
+def test_finished_run_ids_are_an_experiments_finished_live_runs_and_empty_when_unknown(runs):
+    assert runs.finished_run_ids("table1") == ["aaaa00000001"]  # shadow-short was KILLED
+    assert runs.finished_run_ids("baselines") == ["dddd00000004"]  # pdqn-0 FAILED
+    assert runs.finished_run_ids("no-such-experiment") == []
+    runs.delete_run("aaaa00000001")
+    assert runs.finished_run_ids("table1") == []
+
+
 @pytest.mark.parametrize("options, order", [
     (["--sort", "started_at"], ["cccc", "aaaa", "dddd", "bbbb"]),
     (["--sort", "started_at", "--desc"], ["bbbb", "dddd", "aaaa", "cccc"]),

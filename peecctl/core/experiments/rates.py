@@ -17,7 +17,6 @@ import statistics
 from dataclasses import dataclass
 from importlib import resources
 
-import pandas as pd
 import tomllib
 
 from peecctl.core.experiments.evalsets import EvalSetId
@@ -51,8 +50,7 @@ def shipped_rates() -> dict:
 def store_seconds(store, experiment: str | None = None) -> dict[str, float]:
     """recipe key -> median wall seconds (``duration_s``) of the store's FINISHED runs (of
     ``experiment`` when given)."""
-    runs = store.runs(experiment=experiment, status="FINISHED") if experiment is None or experiment in set(
-        store.experiments()["name"]) else pd.DataFrame()
+    runs = store.runs(experiment=experiment, status="FINISHED")
     found: dict[str, list[float]] = {}
     for row in runs.to_dict("records"):
         seconds = row.get("duration_s")
@@ -115,12 +113,6 @@ def _plain_panel(ident: EvalSetId) -> bool:
     return ident.kind == "panel" and not ident.overrides and not ident.digests
 
 
-def _finished_ids(store, experiment: str) -> list[str]:
-    if experiment not in set(store.experiments()["name"]):
-        return []
-    return store.runs(experiment=experiment, status="FINISHED")["id"].tolist()
-
-
 def stored_work(store, plan, step, finished) -> tuple[int, int]:
     """(held-out episodes, best responses) of analysis ``step`` that the store already holds for the
     plan's FINISHED runs: they are read, not played or trained again. Counted from the stored sets of
@@ -131,7 +123,7 @@ def stored_work(store, plan, step, finished) -> tuple[int, int]:
     runs = [finished[job] for job in step.jobs if job in finished]
     mine, episodes, responses = set(runs), 0, 0
     for run in runs:
-        extra = set(_finished_ids(store, exploit_experiment(run))) if step.part == "exploit" else set()
+        extra = set(store.finished_run_ids(exploit_experiment(run))) if step.part == "exploit" else set()
         responses += len(extra)
         for ident, count in _sets(store, run, plan.eval_episodes):
             if step.part == "panel":

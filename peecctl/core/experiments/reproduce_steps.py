@@ -59,8 +59,6 @@ Announce = Callable[[str], None] | None
 
 def finished_runs(store, plan: Plan) -> dict[str, str]:
     """job name -> the id of its FINISHED run in the plan's experiment."""
-    if plan.experiment not in set(store.experiments()["name"]):
-        return {}
     runs = store.runs(experiment=plan.experiment, status="FINISHED")
     wanted = {p.job.name for p in plan.jobs}
     return {name: run_id for name, run_id in zip(runs["name"], runs["id"], strict=True) if name in wanted}

@@ -619,6 +619,11 @@ class Store:
             frame = frame.merge(wide, how="left", left_on="id", right_index=True)
         return frame
 
+    def finished_run_ids(self, experiment: str) -> list[str]:
+        """The ids of the FINISHED live runs of ``experiment``, oldest first ([] when it has none
+        or does not exist)."""
+        return self.runs(experiment=experiment, status="FINISHED")["id"].tolist()
+
     def run(self, run_id: str) -> dict:
         """Everything about one run: the ``RUN_COLUMNS`` fields plus ``config`` (nested dict) and
         ``config_schema`` (the schema it was stored with; None: before configs had one)."""
