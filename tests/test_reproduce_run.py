@@ -300,15 +300,26 @@ def test_table1_against_a_common_pool_per_seed(exploited, tmp_path):
     assert summary["status"] == "FINISHED"
     finished = finished_runs(store, plan)
     assert set(finished) == {"shadow-seed0", "no-comm-seed0"}
-    (seed,) = run_pool(store, plan, finished)
+    (seed,), notes = run_pool(store, plan, finished)
+    assert notes == []
     assert seed.seed == 0 and seed.evaders == ["shadow", "no-comm", "flee", "random-steering"]
     for name in ("shadow", "no-comm"):
         (info,) = stored_runs(store, [finished[f"{name}-seed0"]], "latest")
         _, records, evaluated = held_out_records(store, info, episodes=EVAL)
         assert not evaluated and seed.own[name] == pytest.approx((records["outcome"] == "capture").mean())
         assert 0.0 <= seed.pool[name] <= 1.0
-    again = run_pool(store, plan, finished)  # every cell stored: the same numbers, nothing played
+    again, _ = run_pool(store, plan, finished)  # every cell stored: the same numbers, nothing played
     assert again[0].pool == seed.pool
+    # imported without checkpoints, one cross-play set gone (a bundle exported before its pool): a note
+    (tmp_path / "moved").mkdir()
+    moved = Store(str(_without_artifacts(tmp_path / "store" / "runs.db", tmp_path / "moved")))
+    sets = moved.eval_sets(finished["shadow-seed0"])
+    crossplay = next(s for s in sets["eval_set"]  # against no-comm's evader (exploit's best responses have sets too)
+                     if s.startswith("crossplay-") and s.endswith(f"evader={finished['no-comm-seed0']}"))
+    assert moved.delete_eval_sets([(finished["shadow-seed0"], crossplay)]) == EVAL
+    left_out, notes = run_pool(moved, plan, finished)
+    assert left_out == [] and len(notes) == 1
+    assert notes[0].startswith("seed 0: left out of the pool") and finished["no-comm-seed0"] in notes[0]
 
 
 def test_the_results_tables_are_in_the_results_json(exploited, tmp_path):

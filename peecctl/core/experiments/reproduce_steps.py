@@ -118,37 +118,52 @@ class PoolSeed:
 
 
 def run_pool(store, plan: Plan, finished: Mapping[str, str], *, device: str = "cpu", prepare=None,
-             announce: Announce = None) -> list[PoolSeed]:
-    """Per seed with at least two FINISHED Table 1 runs: cross-play of its runs (stored sets reused) and
-    each pursuer against the reference evaders (the panel's cells), then own and pool P_win per pursuer."""
-    out = []
+             announce: Announce = None) -> tuple[list[PoolSeed], list[str]]:
+    """(per seed with at least two FINISHED Table 1 runs: cross-play of its runs (stored sets reused) and
+    each pursuer against the reference evaders (the panel's cells), then own and pool P_win per pursuer;
+    notes). A seed with cells to play but a run without its checkpoint here (imported from a bundle
+    without its pool) is left out with a note, as in :func:`run_panel`."""
+    out, notes = [], []
     for seed in plan.seeds:
         jobs = [p for p in plan.jobs_of("table1") if p.seed == seed and p.job.name in finished]
         if len(jobs) < 2:
             continue
         infos = _runs(store, [finished[p.job.name] for p in jobs])
-        episodes, eval_seed = plan.eval_episodes, infos[0].config.evaluation.seed
-        played = collect_crossplay(store, infos, episodes=episodes, eval_seed=eval_seed, device=device,
-                                   prepare=prepare, announce=announce)
-        width = infos[0].config.game.width
-        wins = {(p.row, p.column): episode_values(p.records, width)["P_win"].to_numpy(dtype=float)
-                for p in played.pairs}
-        references = {}
-        for i, info in enumerate(infos):
-            panel = collect_panel(store, [info], episodes=episodes, eval_seed=eval_seed, device=device,
-                                  prepare=prepare, announce=announce,
-                                  only=lambda p, e: p.learned and not e.learned)
-            for cell in panel.cells:
-                references[(i, panel.evaders[cell.column].key)] = episode_values(cell.records, width)["P_win"] \
-                    .to_numpy(dtype=float)
-        names = [p.configuration for p in jobs]
-        own, pool = {}, {}
-        for i, name in enumerate(names):
-            own[name] = float(wins[(i, i)].mean())
-            columns = [wins[(i, j)] for j in range(len(infos))] + [references[(i, e)] for e in REFERENCE_EVADERS]
-            pool[name] = paired_mean(columns)[0]
-        out.append(PoolSeed(seed, [*names, *REFERENCE_EVADERS], own, pool))
-    return out
+        try:
+            out.append(_pool_seed(store, seed, [p.configuration for p in jobs], infos, plan.eval_episodes,
+                                  device=device, prepare=prepare, announce=announce))
+        except CheckpointError:
+            missing = [f"{i.label} ({i.run_id})" for i in infos if not has_checkpoint_file(store, i)]
+            if not missing:
+                raise
+            notes.append(f"seed {seed}: left out of the pool, some of its cells are not stored and the checkpoints "
+                         f"of {', '.join(missing)} are not on this machine (imported?): import the bundle that "
+                         "holds its pool")
+    return out, notes
+
+
+def _pool_seed(store, seed: int, names: list[str], infos: list[StoredRun], episodes: int, *, device: str,
+               prepare, announce: Announce) -> PoolSeed:
+    eval_seed = infos[0].config.evaluation.seed
+    played = collect_crossplay(store, infos, episodes=episodes, eval_seed=eval_seed, device=device,
+                               prepare=prepare, announce=announce)
+    width = infos[0].config.game.width
+    wins = {(p.row, p.column): episode_values(p.records, width)["P_win"].to_numpy(dtype=float)
+            for p in played.pairs}
+    references = {}
+    for i, info in enumerate(infos):
+        panel = collect_panel(store, [info], episodes=episodes, eval_seed=eval_seed, device=device,
+                              prepare=prepare, announce=announce,
+                              only=lambda p, e: p.learned and not e.learned)
+        for cell in panel.cells:
+            references[(i, panel.evaders[cell.column].key)] = episode_values(cell.records, width)["P_win"] \
+                .to_numpy(dtype=float)
+    own, pool = {}, {}
+    for i, name in enumerate(names):
+        own[name] = float(wins[(i, i)].mean())
+        columns = [wins[(i, j)] for j in range(len(infos))] + [references[(i, e)] for e in REFERENCE_EVADERS]
+        pool[name] = paired_mean(columns)[0]
+    return PoolSeed(seed, [*names, *REFERENCE_EVADERS], own, pool)
 
 
 @dataclass

@@ -102,7 +102,8 @@ def analyse(store, plan: Plan, *, exploit_base=None, train_responses: TrainRespo
     if asked & {"sensitivity", "uncertainty"}:
         results.best_baseline = best_baseline(table1)
     if "pool" in asked:
-        results.pool = run_pool(store, plan, finished, **common)
+        results.pool, notes = run_pool(store, plan, finished, **common)
+        results.notes += notes
     if "panel" in asked:
         results.panel, notes = run_panel(store, plan, finished, **common)
         results.notes += notes
