@@ -113,6 +113,16 @@ def _plain_panel(ident: EvalSetId) -> bool:
     return ident.kind == "panel" and not ident.overrides and not ident.digests
 
 
+#: part -> whether a stored set (id, the step's runs, the run's best responses) is part of its work.
+_PART_SETS = {
+    "panel": lambda ident, mine, extra: _plain_panel(ident) or ident.is_plain,  # its pair: the held-out set
+    "pool": lambda ident, mine, extra: ((ident.kind == "crossplay" and ident.evader in mine) or ident.is_plain
+                                        or (_plain_panel(ident) and ident.evader in REFERENCE_EVADERS)),
+    "sensitivity": lambda ident, mine, extra: any(o.split("=")[0] in SWEPT_KEYS for o in ident.overrides),
+    "exploit": lambda ident, mine, extra: _plain_panel(ident) or (ident.kind == "crossplay" and ident.evader in extra),
+}
+
+
 def stored_work(store, plan, step, finished) -> tuple[int, int]:
     """(held-out episodes, best responses) of analysis ``step`` that the store already holds for the
     plan's FINISHED runs: they are read, not played or trained again. Counted from the stored sets of
@@ -125,16 +135,10 @@ def stored_work(store, plan, step, finished) -> tuple[int, int]:
     for run in runs:
         extra = set(store.finished_run_ids(exploit_experiment(run))) if step.part == "exploit" else set()
         responses += len(extra)
-        for ident, count in _sets(store, run, plan.eval_episodes):
-            if step.part == "panel":
-                episodes += count * (_plain_panel(ident) or ident.is_plain)  # its pair: the held-out set
-            elif step.part == "pool":
-                episodes += count * ((ident.kind == "crossplay" and ident.evader in mine) or ident.is_plain
-                                     or (_plain_panel(ident) and ident.evader in REFERENCE_EVADERS))
-            elif step.part == "sensitivity":
-                episodes += count * any(o.split("=")[0] in SWEPT_KEYS for o in ident.overrides)
-            elif step.part == "exploit":
-                episodes += count * (_plain_panel(ident) or (ident.kind == "crossplay" and ident.evader in extra))
+        wanted = _PART_SETS.get(step.part)
+        if wanted is not None:
+            episodes += sum(count for ident, count in _sets(store, run, plan.eval_episodes)
+                            if wanted(ident, mine, extra))
         for response in extra:
             episodes += sum(count for ident, count in _sets(store, response, plan.eval_episodes)
                             if ident.kind == "crossplay" and ident.evader == run)
