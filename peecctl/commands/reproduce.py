@@ -219,10 +219,10 @@ def export_bundles(store, plan, folder: Path, uncertainty=None) -> list[dict]:
                              keep_series=keep, keep_queries=query_sets(store, group["id"]))
                for seed, group in runs.groupby("seed", sort=True)]
     for name in map(exploit_experiment, shadow):
-        responses = store.runs(experiment=name, status="FINISHED")
-        if len(responses):
-            written.append(export_bundle(store, list(responses["id"]), folder / f"{name}.bundle.db.gz",
-                                         keep_series=(), keep_queries=query_sets(store, responses["id"])))
+        responses = store.finished_run_ids(name)
+        if responses:
+            written.append(export_bundle(store, responses, folder / f"{name}.bundle.db.gz",
+                                         keep_series=(), keep_queries=query_sets(store, responses)))
     return written
 
 

@@ -91,7 +91,7 @@ def run_panel(store, plan: Plan, finished: Mapping[str, str], *, device: str = "
             played = collect_panel(store, [info], episodes=plan.eval_episodes, eval_seed=info.config.evaluation.seed,
                                    device=device, prepare=prepare, announce=announce, references=references)
         except CheckpointError:
-            if has_checkpoint_file(store, info):
+            if not without_checkpoint(store, [info]):
                 raise
             notes.append(f"{info.label} ({info.run_id}): left out of the panel, some of its cells are not stored and "
                          "its checkpoint is not on this machine (imported?): import the bundle that holds its panel")
@@ -133,7 +133,7 @@ def run_pool(store, plan: Plan, finished: Mapping[str, str], *, device: str = "c
             out.append(_pool_seed(store, seed, [p.configuration for p in jobs], infos, plan.eval_episodes,
                                   device=device, prepare=prepare, announce=announce))
         except CheckpointError:
-            missing = [f"{i.label} ({i.run_id})" for i in infos if not has_checkpoint_file(store, i)]
+            missing = without_checkpoint(store, infos)
             if not missing:
                 raise
             notes.append(f"seed {seed}: left out of the pool, some of its cells are not stored and the checkpoints "
@@ -209,6 +209,12 @@ def run_uncertainty(store, plan: Plan, finished: Mapping[str, str], best: str | 
         result.info, result.eval_set = info, eval_set
         results[info.run_id] = result
     return results, notes
+
+
+def without_checkpoint(store, infos: Sequence[StoredRun]) -> list[str]:
+    """"label (run id)" of each of ``infos`` whose checkpoint is not on this machine: a CheckpointError
+    of theirs means "imported without it" (a note), of the others a real fault (raised)."""
+    return [f"{i.label} ({i.run_id})" for i in infos if not has_checkpoint_file(store, i)]
 
 
 def has_checkpoint_file(store, info: StoredRun) -> bool:
